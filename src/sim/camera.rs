@@ -1,0 +1,123 @@
+//! Camera rendering: stratified supersampling (a box filter over each pixel, so that the grey
+//! level of an edge pixel is its true area coverage), lens distortion, exposure gain, noise.
+//!
+//! Grey levels are linear in radiance (no gamma), so mixed pixels are linear mixes of the two
+//! sides of an edge, as a detector that measures coverage expects.
+
+use image::{Rgb, RgbImage};
+use nalgebra::{Point2, Vector2, Vector3};
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+
+use crate::camera::PinholeCamera;
+use crate::geometry::Pose3;
+use crate::sim::Scene;
+
+/// Rendering options.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RenderOptions {
+    /// Samples per pixel side (4 gives 16 samples a pixel). Default 4.
+    pub samples_per_side: usize,
+    /// Standard deviation of the additive noise, 8-bit grey levels. Default 2.
+    pub noise_sigma: f64,
+    /// Exposure gain applied to radiance. Default 1.
+    pub gain: f64,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        RenderOptions { samples_per_side: 4, noise_sigma: 2.0, gain: 1.0 }
+    }
+}
+
+/// Normalised (undistorted) image coordinates at every pixel corner, so that samples inside a
+/// pixel interpolate them: the distortion is smooth, and one Gauss-Newton inversion per corner
+/// instead of per sample makes rendering 16x cheaper.
+struct RayGrid {
+    width: usize,
+    coords: Vec<Vector2<f64>>,
+}
+
+impl RayGrid {
+    fn new(cam: &PinholeCamera) -> RayGrid {
+        let (w, h) = (cam.width as usize + 1, cam.height as usize + 1);
+        let coords = (0..w * h)
+            .into_par_iter()
+            .map(|i| {
+                let uv = Point2::new((i % w) as f64 - 0.5, (i / w) as f64 - 0.5);
+                cam.normalized_from_pixel(&uv).unwrap_or_else(|| {
+                    let k = &cam.intrinsics;
+                    Vector2::new((uv.x - k.cx) / k.fx, (uv.y - k.cy) / k.fy)
+                })
+            })
+            .collect();
+        RayGrid { width: w, coords }
+    }
+
+    /// Normalised coordinates at pixel position (u, v), (u + 0.5, v + 0.5) in the grid.
+    fn at(&self, u: f64, v: f64) -> Vector2<f64> {
+        let (gx, gy) = (u + 0.5, v + 0.5);
+        let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
+        let (fx, fy) = (gx - ix as f64, gy - iy as f64);
+        let c = |x: usize, y: usize| self.coords[y * self.width + x];
+        c(ix, iy) * ((1.0 - fx) * (1.0 - fy))
+            + c(ix + 1, iy) * (fx * (1.0 - fy))
+            + c(ix, iy + 1) * ((1.0 - fx) * fy)
+            + c(ix + 1, iy + 1) * (fx * fy)
+    }
+}
+
+/// Renders the scene as seen by `cam` at `world_from_camera`.
+pub fn render(
+    scene: &Scene,
+    cam: &PinholeCamera,
+    world_from_camera: &Pose3,
+    options: &RenderOptions,
+    rng: &mut impl Rng,
+) -> RgbImage {
+    let grid = RayGrid::new(cam);
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let n = options.samples_per_side.max(1);
+    let origin = world_from_camera.translation.vector.into();
+    // Per-row seeds drawn from the injected RNG keep the result deterministic in parallel.
+    let row_seeds: Vec<u64> = (0..h).map(|_| rng.random()).collect();
+    let rows: Vec<Vec<[u8; 3]>> = (0..h)
+        .into_par_iter()
+        .map(|v| {
+            use rand::SeedableRng;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(row_seeds[v]);
+            let noise = Normal::new(0.0, options.noise_sigma.max(1e-12)).expect("finite sigma");
+            (0..w)
+                .map(|u| {
+                    let mut acc = [0.0; 3];
+                    for sy in 0..n {
+                        for sx in 0..n {
+                            // Stratified jitter: one sample in each sub-cell.
+                            let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                            let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                            let xn = grid.at(u as f64 + du, v as f64 + dv);
+                            let dir = world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
+                            let c = scene.shade(&origin, &dir);
+                            for k in 0..3 {
+                                acc[k] += c[k];
+                            }
+                        }
+                    }
+                    let scale = options.gain * 255.0 / (n * n) as f64;
+                    acc.map(|c| {
+                        let value = c * scale + if options.noise_sigma > 0.0 { noise.sample(&mut rng) } else { 0.0 };
+                        value.round().clamp(0.0, 255.0) as u8
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let mut img = RgbImage::new(cam.width, cam.height);
+    for (v, row) in rows.iter().enumerate() {
+        for (u, px) in row.iter().enumerate() {
+            img.put_pixel(u as u32, v as u32, Rgb(*px));
+        }
+    }
+    img
+}

@@ -1,0 +1,66 @@
+//! RPLiDAR scan simulation: a spinning single beam with the model's angular step and rate,
+//! motor-speed jitter from scan to scan, a random start phase, beam-angle jitter, range noise
+//! growing with distance, dropouts, and no return from grazing or dark surfaces.
+
+use nalgebra::{Point3, Vector3};
+use rand::Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::geometry::Pose3;
+use crate::lidar2d::{LaserScan, ModelSpec, RangeNoise};
+use crate::sim::Scene;
+
+/// Incidence beyond which nothing comes back (angle from the surface normal).
+const MAX_INCIDENCE_DEG: f64 = 80.0;
+
+/// Simulates one revolution starting at `stamp_s`, for a LiDAR at `world_from_lidar`.
+pub fn simulate_scan(
+    scene: &Scene,
+    spec: &ModelSpec,
+    noise: &RangeNoise,
+    world_from_lidar: &Pose3,
+    stamp_s: f64,
+    rng: &mut impl Rng,
+) -> LaserScan {
+    let std_normal = Normal::new(0.0, 1.0).expect("unit normal");
+    let rate = spec.scan_rate_hz * (1.0 + spec.motor_jitter * std_normal.sample(rng));
+    let samples_per_s = 360.0 * spec.scan_rate_hz / spec.angular_step_deg;
+    let count = (samples_per_s / rate).round().max(8.0) as usize;
+    let increment = std::f64::consts::TAU / count as f64;
+    // The first ray falls anywhere within one step of -pi, as a free-running motor gives.
+    let angle_min = -std::f64::consts::PI + rng.random::<f64>() * increment;
+    let origin: Point3<f64> = world_from_lidar.translation.vector.into();
+    let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
+    let mut ranges = Vec::with_capacity(count);
+    let mut intensities = Vec::with_capacity(count);
+    for i in 0..count {
+        let reported = angle_min + increment * i as f64;
+        let beam = reported + spec.angle_jitter_deg.to_radians() * std_normal.sample(rng);
+        let dir = world_from_lidar.rotation * Vector3::new(beam.cos(), beam.sin(), 0.0);
+        let mut range = 0.0f32;
+        let mut quality = 0.0f32;
+        if let Some(hit) = scene.cast(&origin, &dir) {
+            let reflectivity = scene.materials[hit.material].reflectivity;
+            let cos_incidence = hit.normal.dot(&dir).abs();
+            let dropout = spec.dropout + 0.3 * (1.0 - reflectivity).max(0.0);
+            let r = hit.distance + noise.sigma_m(hit.distance) * std_normal.sample(rng);
+            if cos_incidence > cos_max && rng.random::<f64>() >= dropout && r >= spec.range_min_m && r <= spec.range_max_m
+            {
+                range = r as f32;
+                quality = (47.0 * reflectivity * cos_incidence.sqrt()).round().clamp(1.0, 63.0) as f32;
+            }
+        }
+        ranges.push(range);
+        intensities.push(quality);
+    }
+    LaserScan {
+        stamp: stamp_s,
+        angle_min,
+        angle_increment: increment,
+        time_increment: 1.0 / (rate * count as f64),
+        range_min: spec.range_min_m,
+        range_max: spec.range_max_m,
+        ranges,
+        intensities,
+    }
+}

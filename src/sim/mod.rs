@@ -1,0 +1,19 @@
+//! The simulator: ray casting against a scene of planar polygons, with a camera and 2D LiDARs.
+//!
+//! It is the referee of every accuracy figure: every product carries its exact ground truth.
+//! Seeded and deterministic: the same seed gives the same bytes (RNGs are injected, never
+//! created inside the renderers).
+//!
+//! - [`scene`]: the world (room, clutter, the V-board) and ray casting;
+//! - [`camera`]: image rendering with anti-aliasing (stratified supersampling, a box filter,
+//!   so edges have true sub-pixel positions), lens distortion, exposure and noise;
+//! - [`lidar`]: RPLiDAR scans (angular step, rate, range noise, dropouts, jitter);
+//! - [`vboard`]: whole V-board calibration sessions with their truth.
+
+pub mod camera;
+pub mod lidar;
+pub mod scene;
+pub mod vboard;
+
+pub use scene::{Material, Scene};
+pub use vboard::{NoiseLevel, SimulatedSession, VBoardSessionConfig, simulate_vboard_session};

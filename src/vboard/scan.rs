@@ -1,0 +1,317 @@
+//! Finding the V-board in 2D scans of a stationary board.
+//!
+//! Each scan is cut into segments at range jumps; a segment whose points fit two lines meeting
+//! at about the board's opening angle is a candidate V. Candidates from the pose's scans are
+//! clustered by apex, the largest cluster is the board, and its points from all scans are pooled
+//! for the final two-line fit: the apex is the intersection of the fitted lines (not the nearest
+//! raw point), the outer ends are estimated on the fitted lines from each scan's last point on
+//! the wing, corrected for the known bias of the last point (on average half a sample spacing
+//! short of the edge, since the start phase of a free-running LiDAR is random).
+//!
+//! All positions are in the LiDAR frame (metres, see [`crate::geometry`]).
+
+use nalgebra::{Point2, Vector2};
+
+use crate::geometry::{Line2, median};
+use crate::lidar2d::{LaserScan, ScanPoint};
+use crate::vboard::{VBoard, Wing};
+
+/// Tunables of the scan detector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScanDetectorConfig {
+    /// Fewest points per wing in one scan for a candidate. Default 3.
+    pub min_wing_points: usize,
+    /// Largest difference between the fitted and the nominal opening angle, degrees. Default 20.
+    pub angle_tolerance_deg: f64,
+    /// Largest orthogonal RMS of a pooled wing fit, metres. Default 0.02.
+    pub max_line_rms_m: f64,
+    /// Fewest scans in which the board must be found. Default 3.
+    pub min_scans: usize,
+}
+
+impl Default for ScanDetectorConfig {
+    fn default() -> Self {
+        ScanDetectorConfig { min_wing_points: 3, angle_tolerance_deg: 20.0, max_line_rms_m: 0.02, min_scans: 3 }
+    }
+}
+
+/// The board as the scans of one pose see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanBoardDetection {
+    /// Intersection of the two fitted wing lines.
+    pub apex: Point2<f64>,
+    /// Outer end of each wing on its fitted line, `[left, right]` (left: counter-clockwise side).
+    pub ends: [Point2<f64>; 2],
+    pub lines: [Line2; 2],
+    /// Apex-to-end distance per wing, metres.
+    pub lengths_m: [f64; 2],
+    /// Standard error of each end estimate along its wing, metres.
+    pub end_std_m: [f64; 2],
+    /// Orthogonal RMS of each pooled wing fit, metres.
+    pub line_rms_m: [f64; 2],
+    pub opening_angle_deg: f64,
+    /// Pooled inlier points of each wing from all scans used.
+    pub wing_points: [Vec<Point2<f64>>; 2],
+    pub scans_used: usize,
+    pub scans_total: usize,
+}
+
+/// Why the board was not found.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScanDetectionFailure {
+    #[error("no scans")]
+    NoScans,
+    #[error("no V-shaped segment of the board's size and angle in any scan")]
+    NoCandidate,
+    #[error("the board was found in only {found} of {total} scans (need {needed})")]
+    TooFewScans { found: usize, total: usize, needed: usize },
+    #[error("the pooled wing fit is poor: {0}")]
+    PoorFit(String),
+}
+
+struct Candidate {
+    scan: usize,
+    apex: Point2<f64>,
+    /// Points of each wing (left, right) in ray order.
+    wings: [Vec<ScanPoint>; 2],
+}
+
+/// Splits a scan into runs of valid returns without range jumps.
+fn segments(scan: &LaserScan) -> Vec<Vec<ScanPoint>> {
+    let pts = scan.points();
+    let step = scan.angle_increment.abs();
+    let mut out: Vec<Vec<ScanPoint>> = Vec::new();
+    let mut current: Vec<ScanPoint> = Vec::new();
+    for p in pts {
+        if let Some(last) = current.last() {
+            let gap = p.index - last.index;
+            let allowed = 0.03 + 3.0 * gap as f64 * step * last.range_m.max(p.range_m);
+            if gap > 3 || (p.position - last.position).norm() > allowed {
+                out.push(std::mem::take(&mut current));
+            }
+        }
+        current.push(p);
+    }
+    out.push(current);
+    out
+}
+
+fn line_of(points: &[ScanPoint]) -> Option<(Line2, f64)> {
+    let pts: Vec<Point2<f64>> = points.iter().map(|p| p.position).collect();
+    Line2::fit(&pts)
+}
+
+/// Best split of a segment into two lines; returns (split index, total squared residual).
+fn best_split(seg: &[ScanPoint], min_pts: usize) -> Option<(usize, f64)> {
+    let m = seg.len();
+    let mut best: Option<(usize, f64)> = None;
+    for k in min_pts..=m.saturating_sub(min_pts) {
+        let (Some((_, ra)), Some((_, rb))) = (line_of(&seg[..k]), line_of(&seg[k..])) else { continue };
+        let cost = ra * ra * k as f64 + rb * rb * (m - k) as f64;
+        if best.is_none_or(|(_, c)| cost < c) {
+            best = Some((k, cost));
+        }
+    }
+    best
+}
+
+fn angle_between(a: &Line2, b: &Line2, apex: &Point2<f64>, ends: [&Point2<f64>; 2]) -> f64 {
+    let da = (ends[0] - apex).normalize();
+    let db = (ends[1] - apex).normalize();
+    let _ = (a, b);
+    da.angle(&db).to_degrees()
+}
+
+fn candidate(scan_index: usize, seg: &[ScanPoint], board: &VBoard, cfg: &ScanDetectorConfig) -> Option<Candidate> {
+    if seg.len() < 2 * cfg.min_wing_points {
+        return None;
+    }
+    let chord = (seg[seg.len() - 1].position - seg[0].position).norm();
+    let max_chord = 2.0 * board.top_width_m * 1.2;
+    if chord > max_chord || chord < 0.5 * board.bottom_width_m {
+        return None;
+    }
+    let (k, _) = best_split(seg, cfg.min_wing_points)?;
+    let (la, _) = line_of(&seg[..k])?;
+    let (lb, _) = line_of(&seg[k..])?;
+    let apex = la.intersect(&lb)?;
+    // Scan order is counter-clockwise, so the second part is the left wing.
+    let (right, left) = (seg[..k].to_vec(), seg[k..].to_vec());
+    let (le, re) = (left[left.len() - 1].position, right[0].position);
+    let angle = angle_between(&la, &lb, &apex, [&le, &re]);
+    if (angle - board.opening_angle_deg).abs() > cfg.angle_tolerance_deg {
+        return None;
+    }
+    // The apex must be nearer the sensor than the wing ends (the fold faces the sensor) and
+    // lie between the two parts.
+    let (ll, rl) = ((le - apex).norm(), (re - apex).norm());
+    let longest = 1.3 * board.top_width_m + 0.05;
+    if apex.coords.norm() >= le.coords.norm() || apex.coords.norm() >= re.coords.norm() || ll > longest || rl > longest {
+        return None;
+    }
+    if (apex - seg[k].position).norm() > 0.1 && (apex - seg[k - 1].position).norm() > 0.1 {
+        return None;
+    }
+    Some(Candidate { scan: scan_index, apex, wings: [left, right] })
+}
+
+/// Along-line coordinate of a point on a wing, measured from the apex outwards.
+fn along(apex: &Point2<f64>, dir: &Vector2<f64>, p: &Point2<f64>) -> f64 {
+    (p - apex).dot(dir)
+}
+
+/// Finds the board in the scans of one stationary pose.
+pub fn detect_in_scans(
+    scans: &[LaserScan],
+    board: &VBoard,
+    cfg: &ScanDetectorConfig,
+) -> Result<ScanBoardDetection, ScanDetectionFailure> {
+    if scans.is_empty() {
+        return Err(ScanDetectionFailure::NoScans);
+    }
+    let mut candidates: Vec<Candidate> = Vec::new();
+    for (i, scan) in scans.iter().enumerate() {
+        for seg in segments(scan) {
+            if let Some(c) = candidate(i, &seg, board, cfg) {
+                candidates.push(c);
+            }
+        }
+    }
+    if candidates.is_empty() {
+        return Err(ScanDetectionFailure::NoCandidate);
+    }
+    // Cluster by apex: the board is where most scans agree.
+    let mut best_cluster: Vec<usize> = Vec::new();
+    for c in &candidates {
+        let members: Vec<usize> = (0..candidates.len()).filter(|&j| (candidates[j].apex - c.apex).norm() < 0.15).collect();
+        let mut scans_in: Vec<usize> = members.iter().map(|&j| candidates[j].scan).collect();
+        scans_in.dedup();
+        if scans_in.len() > best_cluster.len() {
+            best_cluster = members;
+        }
+    }
+    // One candidate per scan: the one nearest the cluster's median apex.
+    let mx = median(&best_cluster.iter().map(|&j| candidates[j].apex.x).collect::<Vec<_>>()).unwrap_or(0.0);
+    let my = median(&best_cluster.iter().map(|&j| candidates[j].apex.y).collect::<Vec<_>>()).unwrap_or(0.0);
+    let centre = Point2::new(mx, my);
+    let mut per_scan: Vec<&Candidate> = Vec::new();
+    for s in 0..scans.len() {
+        if let Some(c) = best_cluster
+            .iter()
+            .map(|&j| &candidates[j])
+            .filter(|c| c.scan == s)
+            .min_by(|a, b| (a.apex - centre).norm().total_cmp(&(b.apex - centre).norm()))
+        {
+            per_scan.push(c);
+        }
+    }
+    let needed = cfg.min_scans.min(scans.len()).max(1);
+    if per_scan.len() < needed {
+        return Err(ScanDetectionFailure::TooFewScans { found: per_scan.len(), total: scans.len(), needed });
+    }
+
+    // Pooled fit, then relabel every point by the nearer line and drop outliers, twice.
+    let mut pooled: [Vec<Point2<f64>>; 2] = [Vec::new(), Vec::new()];
+    for c in &per_scan {
+        for w in 0..2 {
+            pooled[w].extend(c.wings[w].iter().map(|p| p.position));
+        }
+    }
+    let fit = |pts: &[Point2<f64>]| Line2::fit(pts).ok_or_else(|| ScanDetectionFailure::PoorFit("degenerate wing".into()));
+    let (mut lines, mut rms) = {
+        let (a, ra) = fit(&pooled[0])?;
+        let (b, rb) = fit(&pooled[1])?;
+        ([a, b], [ra, rb])
+    };
+    let all: Vec<Point2<f64>> = pooled.iter().flatten().copied().collect();
+    for _ in 0..3 {
+        let apex = lines[0].intersect(&lines[1]).ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
+        let mut next: [Vec<Point2<f64>>; 2] = [Vec::new(), Vec::new()];
+        for p in &all {
+            let d = [lines[0].signed_distance(p).abs(), lines[1].signed_distance(p).abs()];
+            let w = if d[0] <= d[1] { 0 } else { 1 };
+            // Keep points on the wing's side of the apex and near its line.
+            let dir = wing_direction(&lines[w], &apex, &pooled[w]);
+            let thr = (3.0 * rms[w]).max(0.004);
+            if d[w] <= thr && along(&apex, &dir, p) > -0.01 {
+                next[w].push(*p);
+            }
+        }
+        let (a, ra) = fit(&next[0])?;
+        let (b, rb) = fit(&next[1])?;
+        lines = [a, b];
+        rms = [ra, rb];
+        pooled = next;
+    }
+    for w in 0..2 {
+        if rms[w] > cfg.max_line_rms_m {
+            return Err(ScanDetectionFailure::PoorFit(format!("wing {w} RMS {:.1} mm", rms[w] * 1e3)));
+        }
+    }
+    let apex = lines[0].intersect(&lines[1]).ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
+
+    // Ends: each scan's outermost point on the wing, plus half the local sample spacing.
+    let mut ends = [Point2::origin(); 2];
+    let mut lengths = [0.0; 2];
+    let mut end_std = [0.0; 2];
+    for w in 0..2 {
+        let dir = wing_direction(&lines[w], &apex, &pooled[w]);
+        let mut estimates = Vec::new();
+        for c in &per_scan {
+            let mut coords: Vec<f64> = c.wings[w]
+                .iter()
+                .filter(|p| lines[w].signed_distance(&p.position).abs() <= (3.0 * rms[w]).max(0.004))
+                .map(|p| along(&apex, &dir, &p.position))
+                .collect();
+            if coords.len() < 2 {
+                continue;
+            }
+            coords.sort_by(|a, b| a.total_cmp(b));
+            let spacings: Vec<f64> = coords.windows(2).map(|p| p[1] - p[0]).collect();
+            let spacing = median(&spacings[spacings.len().saturating_sub(3)..]).unwrap_or(0.0);
+            estimates.push(coords[coords.len() - 1] + 0.5 * spacing);
+        }
+        if estimates.is_empty() {
+            return Err(ScanDetectionFailure::PoorFit("no wing ends".into()));
+        }
+        // A dropped last point leaves a scan a whole spacing short: drop such stragglers.
+        let m = median(&estimates).unwrap_or(0.0);
+        let mad = median(&estimates.iter().map(|e| (e - m).abs()).collect::<Vec<_>>()).unwrap_or(0.0);
+        let kept: Vec<f64> = estimates.iter().copied().filter(|e| (e - m).abs() <= 3.0 * mad.max(1e-4) * 1.4826).collect();
+        let mean = kept.iter().sum::<f64>() / kept.len() as f64;
+        let var = kept.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (kept.len().max(2) - 1) as f64;
+        end_std[w] = (var / kept.len() as f64).sqrt();
+        lengths[w] = mean;
+        ends[w] = apex + dir * mean;
+    }
+    let opening = (ends[0] - apex).angle(&(ends[1] - apex)).to_degrees();
+    if (opening - board.opening_angle_deg).abs() > cfg.angle_tolerance_deg {
+        return Err(ScanDetectionFailure::PoorFit(format!("opening angle {opening:.1} deg")));
+    }
+    Ok(ScanBoardDetection {
+        apex,
+        ends,
+        lines,
+        lengths_m: lengths,
+        end_std_m: end_std,
+        line_rms_m: rms,
+        opening_angle_deg: opening,
+        wing_points: pooled,
+        scans_used: per_scan.len(),
+        scans_total: scans.len(),
+    })
+}
+
+/// Unit direction of a wing line pointing from the apex towards the wing's points.
+fn wing_direction(line: &Line2, apex: &Point2<f64>, points: &[Point2<f64>]) -> Vector2<f64> {
+    let d = line.direction();
+    let mean: Vector2<f64> = points.iter().map(|p| p - apex).sum::<Vector2<f64>>() / points.len().max(1) as f64;
+    if mean.dot(&d) >= 0.0 { d } else { -d }
+}
+
+impl ScanBoardDetection {
+    /// The detection's point for a wing end, by [`Wing`].
+    pub fn end(&self, wing: Wing) -> Point2<f64> {
+        self.ends[wing.index()]
+    }
+}

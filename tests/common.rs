@@ -1,0 +1,22 @@
+//! Shared fixtures: small simulated sessions, cached per seed within the test binary.
+
+use std::sync::{Arc, Mutex, OnceLock};
+
+use lidarcam::rig::{Rig, default_rig};
+use lidarcam::sim::{SimulatedSession, VBoardSessionConfig, simulate_vboard_session};
+
+pub fn rig() -> Rig {
+    default_rig()
+}
+
+/// A simulated session of `poses` poses for `seed`, simulated once per test binary.
+pub fn session(poses: usize, seed: u64) -> Arc<SimulatedSession> {
+    static CACHE: OnceLock<Mutex<Vec<((usize, u64), Arc<SimulatedSession>)>>> = OnceLock::new();
+    let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
+    if let Some((_, s)) = cache.lock().unwrap().iter().find(|(k, _)| *k == (poses, seed)) {
+        return s.clone();
+    }
+    let s = Arc::new(simulate_vboard_session(&rig(), &VBoardSessionConfig::new(poses, seed)).unwrap());
+    cache.lock().unwrap().push(((poses, seed), s.clone()));
+    s
+}

@@ -1,0 +1,4 @@
+//! Integration tests: one binary, modules by concern.
+
+mod common;
+mod detection;
