@@ -1,3 +1,202 @@
-fn main() {
-    println!("Hello, world!");
+//! The `lidarcam` command: a thin shell over the library.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+
+use lidarcam::demo::{calibrate_and_write, notes, summary_table};
+use lidarcam::lidar2d::LidarModel;
+use lidarcam::rig::{Rig, default_rig};
+use lidarcam::session::Session;
+use lidarcam::sim::{NoiseLevel, VBoardSessionConfig, simulate_vboard_session};
+
+#[derive(Parser)]
+#[command(name = "lidarcam", version, about = "2D LiDAR and camera calibration, simulation and mapping for low-cost robots")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a V-board session, calibrate it and report the errors against the truth.
+    Demo {
+        /// Where to write the session, the results and the overlays.
+        #[arg(long, default_value = "demo-out")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Board poses.
+        #[arg(long, default_value_t = 15)]
+        poses: usize,
+        /// Print one JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Simulate sensor data.
+    Sim {
+        #[command(subcommand)]
+        what: SimCommand,
+    },
+    /// Calibrate sensors.
+    Calibrate {
+        #[command(subcommand)]
+        what: CalibrateCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// A V-board calibration session: per pose, scans of each LiDAR and one image, plus the truth.
+    Vboard {
+        #[arg(long)]
+        rig: PathBuf,
+        #[arg(long, default_value_t = 15)]
+        poses: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Scans per LiDAR per pose.
+        #[arg(long, default_value_t = 30)]
+        scans: usize,
+        /// Simulate every LiDAR as this model instead of the rig's.
+        #[arg(long, value_parser = parse_model)]
+        lidar_model: Option<LidarModel>,
+        /// Range noise: what real units typically show, or the datasheet's bound.
+        #[arg(long, value_enum, default_value_t = NoiseLevel::Typical)]
+        noise: NoiseLevel,
+    },
+}
+
+#[derive(Subcommand)]
+enum CalibrateCommand {
+    /// Each 2D LiDAR to the camera with a V-shaped board.
+    Vboard {
+        #[arg(long)]
+        rig: PathBuf,
+        /// The session directory (see `sim vboard`).
+        #[arg(long)]
+        data: PathBuf,
+        /// The calibrated rig to write; camera_info, static transforms and overlays go beside it.
+        /// Default: DATA/calibrated-rig.toml.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_model(s: &str) -> Result<LidarModel, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "a1" => Ok(LidarModel::A1),
+        "a2" => Ok(LidarModel::A2),
+        "a3" => Ok(LidarModel::A3),
+        "s1" => Ok(LidarModel::S1),
+        other => Err(format!("unknown model `{other}`: expected a1, a2, a3 or s1")),
+    }
+}
+
+fn print_json(value: &serde_json::Value) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{}", serde_json::to_string_pretty(value)?)?;
+    Ok(())
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Demo { out, seed, poses, json } => {
+            let start = Instant::now();
+            let rig = default_rig();
+            let mut cfg = VBoardSessionConfig::new(poses, seed);
+            cfg.seed = seed;
+            let sim = simulate_vboard_session(&rig, &cfg).context("simulating the session")?;
+            let session_dir = out.join("session");
+            let session = Session::write(&session_dir, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
+                .context("writing the simulated session")?;
+            let calib_start = Instant::now();
+            let (report, files) = calibrate_and_write(&session, &rig, std::path::Path::new("calib/kobuki-two-rplidar.toml"), &out.join("calibrated-rig.toml"))
+                .map_err(|e| anyhow::anyhow!(e))
+                .context("calibrating")?;
+            let calib_s = calib_start.elapsed().as_secs_f64();
+            if json {
+                let mut v = serde_json::to_value(&report)?;
+                v["files"] = serde_json::to_value(&files)?;
+                v["session_dir"] = serde_json::to_value(&session_dir)?;
+                v["seed"] = seed.into();
+                v["calibration_seconds"] = calib_s.into();
+                v["total_seconds"] = start.elapsed().as_secs_f64().into();
+                print_json(&v)?;
+            } else {
+                println!("lidarcam demo: {poses} simulated V-board poses, seed {seed}\n");
+                print!("{}", summary_table(&report));
+                println!();
+                print!("{}", notes(&report));
+                println!(
+                    "\nwrote {} and {} overlays under {}; calibration took {:.2} s (detection included), the whole demo {:.1} s",
+                    files.rig.display(),
+                    files.overlays.len(),
+                    out.display(),
+                    calib_s,
+                    start.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Command::Sim { what: SimCommand::Vboard { rig, poses, seed, out, scans, lidar_model, noise } } => {
+            let rig_file = Rig::load(&rig)?;
+            let mut cfg = VBoardSessionConfig::new(poses, seed);
+            cfg.scans_per_pose = scans;
+            cfg.lidar_model = lidar_model;
+            cfg.lidar_noise = noise;
+            if poses == 0 {
+                bail!("--poses must be at least 1");
+            }
+            let sim = simulate_vboard_session(&rig_file, &cfg).context("simulating the session")?;
+            Session::write(&out, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth)).context("writing the session")?;
+            println!("wrote {} poses to {} (truth in {})", poses, out.display(), out.join(lidarcam::session::TRUTH).display());
+        }
+        Command::Calibrate { what: CalibrateCommand::Vboard { rig, data, out, json } } => {
+            let rig_file = Rig::load(&rig)?;
+            let session = Session::open(&data)?;
+            let out = out.unwrap_or_else(|| data.join("calibrated-rig.toml"));
+            let (report, files) = calibrate_and_write(&session, &rig_file, &rig, &out).map_err(|e| anyhow::anyhow!(e))?;
+            if json {
+                let mut v = serde_json::to_value(&report)?;
+                v["files"] = serde_json::to_value(&files)?;
+                print_json(&v)?;
+            } else {
+                print!("{}", summary_table(&report));
+                println!();
+                print!("{}", notes(&report));
+                println!("\nwrote {}", files.rig.display());
+                if let Some(c) = &files.camera_info {
+                    println!("wrote {}", c.display());
+                }
+                println!("wrote {}", files.static_transforms.display());
+                println!("wrote {} overlays in {}", files.overlays.len(), out.parent().unwrap_or(&out).join("overlays").display());
+            }
+            if !report.failed.is_empty() {
+                bail!("{} LiDAR(s) could not be calibrated", report.failed.len());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -35,3 +35,38 @@ fn scan_detection_finds_apex_and_ends_near_truth() {
     assert!(max_apex < 0.006, "apex error up to {:.1} mm", max_apex * 1e3);
     assert!(rms_end < 0.006, "end RMS error {:.1} mm", rms_end * 1e3);
 }
+
+#[test]
+fn image_detection_finds_corners_near_truth() {
+    use lidarcam::vboard::Wing;
+    use lidarcam::vboard::image::{ImageDetectorConfig, detect_in_image};
+    let s = common::session(6, 11);
+    let rig = common::rig();
+    let board = &s.truth.board;
+    let cam = rig.cameras[0].model().unwrap();
+    let base_from_camera = s.truth.base_from_camera.to_pose().unwrap();
+    let mut errs = Vec::new();
+    for pose in &s.poses {
+        let det = detect_in_image(&pose.image, rig.vboard.as_ref().unwrap(), Some(&cam), &ImageDetectorConfig::default()).unwrap();
+        let camera_from_board = base_from_camera.inverse() * s.truth.poses[pose.index].base_from_board.to_pose().unwrap();
+        for wing in Wing::BOTH {
+            for (i, c) in board.wing_corners().iter().enumerate() {
+                let truth = cam.project(&(camera_from_board * board.board_point(wing, c))).unwrap();
+                let e = (det.wings[wing.index()].corners_px[i] - truth).norm();
+                errs.push(e);
+                eprintln!("pose {} {wing:?} corner {i}: {e:.3} px (samples {:?})", pose.index, det.wings[wing.index()].edge_samples);
+            }
+        }
+    }
+    let rms = lidarcam::geometry::rms(errs.iter().copied());
+    let max = errs.iter().cloned().fold(0.0, f64::max);
+    eprintln!("corner RMS {rms:.3} px, max {max:.3} px");
+    assert!(rms < 0.3, "corner RMS {rms:.3} px");
+}
+
+#[test]
+#[ignore]
+fn dump_pose0() {
+    let s = common::session(6, 11);
+    s.poses[0].image.save("/tmp/pose0.png").unwrap();
+}

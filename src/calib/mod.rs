@@ -1,1 +1,5 @@
-
+pub mod extrinsic;
+pub mod homography;
+pub mod lm;
+pub mod session;
+pub mod vboard;

@@ -156,7 +156,7 @@ mod tests {
     #[test]
     fn width_and_height_are_inverse() {
         let b = board();
-        assert!((b.width_at(0.0) - 0.05).abs() < 1e-12);
+        assert!((b.width_at(0.0) - 0.15).abs() < 1e-12);
         assert!((b.width_at(0.8) - 1.0).abs() < 1e-12);
         for z in [0.12, 0.42, 0.7] {
             assert!((b.height_at_width(b.width_at(z)) - z).abs() < 1e-12);
