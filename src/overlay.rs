@@ -16,7 +16,7 @@ pub fn draw_overlay(image: &RgbImage, results: &[&LidarCalibrationResult], point
     for (i, (result, pts)) in results.iter().zip(points).enumerate() {
         let colour = Rgb(COLOURS[i % COLOURS.len()]);
         for p in pts.iter() {
-            let uv = result.pixel(p);
+            let Some(uv) = result.pixel(p) else { continue };
             if uv.x >= 0.0 && uv.y >= 0.0 && uv.x < out.width() as f64 && uv.y < out.height() as f64 {
                 draw_filled_circle_mut(&mut out, (uv.x.round() as i32, uv.y.round() as i32), 1, colour);
             }

@@ -323,7 +323,7 @@ mod tests {
         let src = DEFAULT_RIG_TOML.replacen("name = \"lidar_high\"", "name = \"lidar_low\"", 1);
         let err = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err();
         assert!(matches!(&err, RigError::Invalid { key, line, .. } if key == "name" && *line > 1), "{err}");
-        let src = DEFAULT_RIG_TOML.replacen("top_width_m = 1.0", "top_width_m = 0.05", 1);
+        let src = DEFAULT_RIG_TOML.replacen("top_width_m = 1.0", "top_width_m = 0.18", 1);
         let msg = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err().to_string();
         assert!(msg.contains("vboard.top_width_m"), "{msg}");
     }

@@ -64,9 +64,3 @@ fn image_detection_finds_corners_near_truth() {
     assert!(rms < 0.3, "corner RMS {rms:.3} px");
 }
 
-#[test]
-#[ignore]
-fn dump_pose0() {
-    let s = common::session(6, 11);
-    s.poses[0].image.save("/tmp/pose0.png").unwrap();
-}

@@ -210,8 +210,11 @@ fn proportion_factors(
                     let p = base_from_lidar.inverse() * Point3::new(x, y, h);
                     Point2::new(p.x, p.y)
                 };
-                let uv_lo = lo.result.pixel(&in_lidar(base_from_lo, *h_lo));
-                let uv_up = up.result.pixel(&in_lidar(base_from_up, *h_up));
+                let (Some(uv_lo), Some(uv_up)) =
+                    (lo.result.pixel(&in_lidar(base_from_lo, *h_lo)), up.result.pixel(&in_lidar(base_from_up, *h_up)))
+                else {
+                    continue;
+                };
                 let k = dh / (uv_lo.y - uv_up.y);
                 let k_true = truth.and_then(|t| {
                     let cam = PinholeCamera::new(u32::MAX, u32::MAX, t.intrinsics);

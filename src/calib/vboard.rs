@@ -254,6 +254,9 @@ pub struct LidarCalibrationResult {
     pub rejected: Vec<RejectedPose>,
     #[serde(skip)]
     pub homography_matrix: Matrix3<f64>,
+    /// Sign of the homogeneous scale of points in front of the camera (the board's).
+    #[serde(skip)]
+    pub front_sign: f64,
     #[serde(skip)]
     pub camera: Option<PinholeCamera>,
 }
@@ -265,13 +268,18 @@ pub struct RejectedPose {
 }
 
 impl LidarCalibrationResult {
-    /// Raw image pixel of a scan-plane point through the calibrated homography.
-    pub fn pixel(&self, p: &Point2<f64>) -> Point2<f64> {
+    /// Raw image pixel of a scan-plane point through the calibrated homography; `None` for
+    /// points behind the camera (a homography alone would mirror them into the image).
+    pub fn pixel(&self, p: &Point2<f64>) -> Option<Point2<f64>> {
+        let w = (self.homography_matrix * nalgebra::Vector3::new(p.x, p.y, 1.0)).z;
+        if w * self.front_sign <= 1e-9 {
+            return None;
+        }
         let q = homography::apply(&self.homography_matrix, p);
-        match (&self.camera, self.ideal_pixels) {
+        Some(match (&self.camera, self.ideal_pixels) {
             (Some(cam), true) => cam.pixel_from_ideal(&q),
             _ => q,
-        }
+        })
     }
 
     /// Raw pixel of a scan-plane point through the extrinsic, when there is one.
@@ -485,6 +493,7 @@ pub fn calibrate_lidar(
         suggestion,
         rejected,
         homography_matrix: hn,
+        front_sign: (hn * nalgebra::Vector3::new(used[0].scan[1].x, used[0].scan[1].y, 1.0)).z.signum(),
         camera: camera.copied(),
     })
 }
@@ -536,15 +545,19 @@ fn spread_warnings(apexes: &[Point2<f64>]) -> Vec<String> {
 fn suggest_pose(fit: &JointFit, camera: Option<&PinholeCamera>, apexes: &[Point2<f64>]) -> Option<PoseSuggestion> {
     let x0: Vec<f64> = homography::to_params(&(fit.td_inv.try_inverse()? * fit.homography * fit.ts.try_inverse()?)).to_vec();
     let (width, height) = camera.map(|c| (c.width as f64, c.height as f64)).unwrap_or((f64::MAX, f64::MAX));
-    let rmax = apexes.iter().map(|p| p.coords.norm()).fold(0.0, f64::max).max(2.0) + 0.5;
+    // Candidates where a board can stand: no nearer than the nearest pose (closer, the board
+    // would not fit in the image), a little beyond the farthest, well inside the image.
+    let rmin = apexes.iter().map(|p| p.coords.norm()).fold(f64::MAX, f64::min);
+    let rmax = apexes.iter().map(|p| p.coords.norm()).fold(0.0, f64::max) + 0.5;
     let mut candidates = Vec::new();
-    let mut r = 1.0;
+    let mut r = rmin;
     while r <= rmax {
         for b in (-30..=30).step_by(5) {
             let bearing = (b as f64).to_radians();
             let q = Point2::new(r * bearing.cos(), r * bearing.sin());
             let uv = homography::apply(&fit.homography, &q);
-            if !(uv.x >= 0.0 && uv.y >= 0.0 && uv.x < width && uv.y < height) {
+            let (m_u, m_v) = (0.15 * width.min(1e6), 0.1 * height.min(1e6));
+            if !(uv.x >= m_u && uv.y >= m_v && uv.x < width - m_u && uv.y < height - m_v) {
                 continue;
             }
             // Pixel Jacobian with respect to the 8 parameters, then J C J^T.
@@ -606,7 +619,8 @@ pub fn compare_with_truth(
         if !(t.x >= 0.0 && t.y >= 0.0 && t.x < image_size.0 as f64 && t.y < image_size.1 as f64) {
             continue;
         }
-        h_err.push((result.pixel(&q) - t).norm());
+        let Some(uv) = result.pixel(&q) else { continue };
+        h_err.push((uv - t).norm());
         if let Some(uv) = result.pixel_by_extrinsic(&q) {
             e_err.push((uv - t).norm());
         }

@@ -371,16 +371,18 @@ fn detect_wing(
         };
         // Pass 1 along the coarse chord with a wide window, pass 2 around the fitted line.
         let chord = |p: &Point2<f64>| *p;
-        let m1 = (margin(&a, &b, &prev, 5.0), margin(&b, &a, &next, 5.0));
-        let first = edge_samples(img, &a, &b, &centroid, 5, m1, &chord);
+        // Short edges (the foot of a wing) get narrower windows, so that more of them is usable.
+        let (w1, w2) = if (b - a).norm() < 40.0 { (3, 2) } else { (5, 3) };
+        let m1 = (margin(&a, &b, &prev, w1 as f64), margin(&b, &a, &next, w1 as f64));
+        let first = edge_samples(img, &a, &b, &centroid, w1, m1, &chord);
         let ideal: Vec<Point2<f64>> = first.iter().map(to_ideal).collect();
         let fitted = if ideal.len() >= 3 { robust_line(&ideal) } else { None };
         let line = match fitted {
             Some((line, _, _)) => {
                 let predict = |p: &Point2<f64>| to_raw(&line.project(&to_ideal(p)));
-                let m2 = (margin(&a, &b, &prev, 3.0), margin(&b, &a, &next, 3.0));
+                let m2 = (margin(&a, &b, &prev, w2 as f64), margin(&b, &a, &next, w2 as f64));
                 let second: Vec<Point2<f64>> =
-                    edge_samples(img, &a, &b, &centroid, 3, m2, &predict).iter().map(to_ideal).collect();
+                    edge_samples(img, &a, &b, &centroid, w2, m2, &predict).iter().map(to_ideal).collect();
                 match if second.len() >= 3 { robust_line(&second) } else { None } {
                     Some((l, r, n)) => {
                         rms[e] = r;
@@ -401,7 +403,8 @@ fn detect_wing(
         *corner = lines[(i + 3) % 4]
             .intersect(&lines[i])
             .ok_or(ImageDetectionFailure::EdgeFailed { wing, edge: EDGE_NAMES[i] })?;
-        if (to_raw(corner) - coarse[i]).norm() > 6.0 {
+        // The coarse hull corner can sit a few pixels off at a blunt tip; far off is a failure.
+        if (to_raw(corner) - coarse[i]).norm() > 15.0 {
             return Err(ImageDetectionFailure::EdgeFailed { wing, edge: EDGE_NAMES[i] });
         }
     }

@@ -256,31 +256,55 @@ pub fn detect_in_scans(
     let mut end_std = [0.0; 2];
     for w in 0..2 {
         let dir = wing_direction(&lines[w], &apex, &pooled[w]);
-        let mut estimates = Vec::new();
+        // Per scan: the outermost point on the wing and the local sample spacing there.
+        let mut lasts: Vec<(f64, f64)> = Vec::new();
         for c in &per_scan {
-            let mut coords: Vec<f64> = c.wings[w]
-                .iter()
-                .filter(|p| lines[w].signed_distance(&p.position).abs() <= (3.0 * rms[w]).max(0.004))
-                .map(|p| along(&apex, &dir, &p.position))
-                .collect();
-            if coords.len() < 2 {
+            let on_line: Vec<&ScanPoint> =
+                c.wings[w].iter().filter(|p| lines[w].signed_distance(&p.position).abs() <= (3.0 * rms[w]).max(0.004)).collect();
+            let Some(outer) = on_line.iter().max_by(|a, b| along(&apex, &dir, &a.position).total_cmp(&along(&apex, &dir, &b.position)))
+            else {
+                continue;
+            };
+            // Only a scan whose next ray outwards saw the background tells where the wing ends:
+            // after a dropped sample the last point on the wing may be a whole spacing short.
+            let scan = &scans[c.scan];
+            let next = if w == 0 { outer.index + 1 } else { outer.index.wrapping_sub(1) };
+            let sees_background = next < scan.ranges.len() && scan.is_valid(next) && scan.ranges[next] as f64 > outer.range_m + 0.05;
+            if !sees_background {
                 continue;
             }
-            coords.sort_by(|a, b| a.total_cmp(b));
-            let spacings: Vec<f64> = coords.windows(2).map(|p| p[1] - p[0]).collect();
-            let spacing = median(&spacings[spacings.len().saturating_sub(3)..]).unwrap_or(0.0);
-            estimates.push(coords[coords.len() - 1] + 0.5 * spacing);
+            let last = along(&apex, &dir, &outer.position);
+            // The spacing of samples along the wing at its end, from the geometry: a ray at
+            // angle alpha to the wing advances r * step / sin(alpha) along it per step. (The
+            // spacing between the last measured points is noisier and biased short, since the
+            // spacing grows towards the end.)
+            let end_point = apex + dir * last;
+            let ray = end_point.coords.normalize();
+            let sin_alpha = ray.perp(&dir).abs().max(0.05);
+            let spacing = end_point.coords.norm() * scan.angle_increment.abs() / sin_alpha;
+            lasts.push((last, spacing));
         }
-        if estimates.is_empty() {
+        if lasts.is_empty() {
             return Err(ScanDetectionFailure::PoorFit("no wing ends".into()));
         }
-        // A dropped last point leaves a scan a whole spacing short: drop such stragglers.
-        let m = median(&estimates).unwrap_or(0.0);
-        let mad = median(&estimates.iter().map(|e| (e - m).abs()).collect::<Vec<_>>()).unwrap_or(0.0);
-        let kept: Vec<f64> = estimates.iter().copied().filter(|e| (e - m).abs() <= 3.0 * mad.max(1e-4) * 1.4826).collect();
-        let mean = kept.iter().sum::<f64>() / kept.len() as f64;
-        let var = kept.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (kept.len().max(2) - 1) as f64;
-        end_std[w] = (var / kept.len() as f64).sqrt();
+        // Stragglers (a return off the wing's edge, a bad range) are dropped.
+        let values: Vec<f64> = lasts.iter().map(|l| l.0).collect();
+        let m = median(&values).unwrap_or(0.0);
+        let spacing = median(&lasts.iter().map(|l| l.1).collect::<Vec<_>>()).unwrap_or(0.0);
+        let kept: Vec<(f64, f64)> = lasts.iter().copied().filter(|l| (l.0 - m).abs() <= 0.75 * spacing.max(0.004)).collect();
+        let kept = if kept.len() >= 2 { kept } else { lasts.clone() };
+        // The edge lies past every scan's last point and short of every scan's next sample:
+        // with random start phases, the midpoint of the tightest such interval is far sharper
+        // than the mean plus half a spacing (its error falls as 1/n, not 1/sqrt(n)). The second
+        // extreme on each side keeps one noisy scan from deciding.
+        let mut lows: Vec<f64> = kept.iter().map(|l| l.0).collect();
+        let mut highs: Vec<f64> = kept.iter().map(|l| l.0 + l.1).collect();
+        lows.sort_by(|a, b| b.total_cmp(a));
+        highs.sort_by(|a, b| a.total_cmp(b));
+        let k = usize::from(kept.len() >= 6);
+        let mean = 0.5 * (lows[k] + highs[k]);
+        let n = kept.len() as f64;
+        end_std[w] = ((spacing / (n + 1.0)).powi(2) + 0.5 * rms[w].powi(2)).sqrt();
         lengths[w] = mean;
         ends[w] = apex + dir * mean;
     }
