@@ -34,7 +34,11 @@ pub struct PinholeCamera {
 
 impl PinholeCamera {
     pub fn new(width: u32, height: u32, intrinsics: Intrinsics) -> Self {
-        PinholeCamera { width, height, intrinsics }
+        PinholeCamera {
+            width,
+            height,
+            intrinsics,
+        }
     }
 
     /// The 3x3 camera matrix K.
@@ -74,8 +78,12 @@ impl PinholeCamera {
             }
             // Numeric Jacobian: the model is cheap and this keeps one source of truth for it.
             let h = 1e-7;
-            let jx = (self.distort_normalized(&(p + Vector2::new(h, 0.0))) - self.distort_normalized(&p)) / h;
-            let jy = (self.distort_normalized(&(p + Vector2::new(0.0, h))) - self.distort_normalized(&p)) / h;
+            let jx = (self.distort_normalized(&(p + Vector2::new(h, 0.0)))
+                - self.distort_normalized(&p))
+                / h;
+            let jy = (self.distort_normalized(&(p + Vector2::new(0.0, h)))
+                - self.distort_normalized(&p))
+                / h;
             let j = nalgebra::Matrix2::from_columns(&[jx, jy]);
             p -= j.try_inverse()? * err;
         }
@@ -101,7 +109,10 @@ impl PinholeCamera {
         if p_in_camera.z <= 1e-9 {
             return None;
         }
-        Some(self.pixel_from_normalized(&Vector2::new(p_in_camera.x / p_in_camera.z, p_in_camera.y / p_in_camera.z)))
+        Some(self.pixel_from_normalized(&Vector2::new(
+            p_in_camera.x / p_in_camera.z,
+            p_in_camera.y / p_in_camera.z,
+        )))
     }
 
     /// The viewing ray of a pixel, as a unit vector in the camera frame.
@@ -120,7 +131,10 @@ impl PinholeCamera {
     /// The raw (distorted) pixel of an ideal pixel.
     pub fn pixel_from_ideal(&self, ideal: &Point2<f64>) -> Point2<f64> {
         let i = &self.intrinsics;
-        self.pixel_from_normalized(&Vector2::new((ideal.x - i.cx) / i.fx, (ideal.y - i.cy) / i.fy))
+        self.pixel_from_normalized(&Vector2::new(
+            (ideal.x - i.cx) / i.fx,
+            (ideal.y - i.cy) / i.fy,
+        ))
     }
 
     /// Whether a pixel lies inside the image, at least `margin_px` from its border.
@@ -135,7 +149,12 @@ impl PinholeCamera {
     pub fn camera_info_yaml(&self, camera_name: &str) -> String {
         let i = &self.intrinsics;
         let d = i.distortion;
-        let list = |v: &[f64]| v.iter().map(|x| format!("{x:.9}")).collect::<Vec<_>>().join(", ");
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.9}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
         format!(
             "image_width: {w}\nimage_height: {h}\ncamera_name: {camera_name}\n\
 camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{k}]\n\
@@ -146,7 +165,9 @@ projection_matrix:\n  rows: 3\n  cols: 4\n  data: [{p}]\n",
             h = self.height,
             k = list(&[i.fx, 0.0, i.cx, 0.0, i.fy, i.cy, 0.0, 0.0, 1.0]),
             d = list(&d),
-            p = list(&[i.fx, 0.0, i.cx, 0.0, 0.0, i.fy, i.cy, 0.0, 0.0, 0.0, 1.0, 0.0]),
+            p = list(&[
+                i.fx, 0.0, i.cx, 0.0, 0.0, i.fy, i.cy, 0.0, 0.0, 0.0, 1.0, 0.0
+            ]),
         )
     }
 }
@@ -159,7 +180,13 @@ mod tests {
         PinholeCamera::new(
             640,
             480,
-            Intrinsics { fx: 500.0, fy: 500.0, cx: 320.0, cy: 240.0, distortion: [-0.1, 0.01, 0.001, -0.002, 0.0] },
+            Intrinsics {
+                fx: 500.0,
+                fy: 500.0,
+                cx: 320.0,
+                cy: 240.0,
+                distortion: [-0.1, 0.01, 0.001, -0.002, 0.0],
+            },
         )
     }
 
@@ -204,6 +231,10 @@ mod tests {
         assert!(yaml.contains("image_width: 640"));
         assert!(yaml.contains("distortion_model: plumb_bob"));
         assert!(yaml.contains("data: [500.000000000, 0.000000000, 320.000000000"));
-        assert!(yaml.contains("data: [-0.100000000, 0.010000000, 0.001000000, -0.002000000, 0.000000000]"));
+        assert!(
+            yaml.contains(
+                "data: [-0.100000000, 0.010000000, 0.001000000, -0.002000000, 0.000000000]"
+            )
+        );
     }
 }

@@ -4,7 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::calib::session::{VBoardReport, calibrate_session, calibrated_rig, static_transform_lines};
+use crate::calib::session::{
+    VBoardReport, calibrate_session, calibrated_rig, static_transform_lines,
+};
 use crate::calib::vboard::VBoardCalibrationConfig;
 use crate::overlay::draw_overlay;
 use crate::rig::Rig;
@@ -42,9 +44,15 @@ fn write(path: &Path, text: &str) -> Result<(), OutputError> {
     if let Some(parent) = path.parent()
         && !parent.as_os_str().is_empty()
     {
-        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write { path: parent.into(), source })?;
+        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
+            path: parent.into(),
+            source,
+        })?;
     }
-    std::fs::write(path, text).map_err(|source| OutputError::Write { path: path.into(), source })
+    std::fs::write(path, text).map_err(|source| OutputError::Write {
+        path: path.into(),
+        source,
+    })
 }
 
 /// Calibrates `session` and writes the results: the calibrated rig at `out_rig`, and beside it
@@ -55,13 +63,17 @@ pub fn calibrate_and_write(
     rig_path: &Path,
     out_rig: &Path,
 ) -> Result<(VBoardReport, WrittenFiles), Box<dyn std::error::Error + Send + Sync>> {
-    let (report, poses) = calibrate_session(session, rig, rig_path, &VBoardCalibrationConfig::default())?;
+    let (report, poses) =
+        calibrate_session(session, rig, rig_path, &VBoardCalibrationConfig::default())?;
     let dir = out_rig.parent().map(Path::to_path_buf).unwrap_or_default();
     let calibrated = calibrated_rig(rig, &report, &report.camera);
     if let Some(parent) = out_rig.parent()
         && !parent.as_os_str().is_empty()
     {
-        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write { path: parent.into(), source })?;
+        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
+            path: parent.into(),
+            source,
+        })?;
     }
     calibrated.save(
         out_rig,
@@ -77,7 +89,9 @@ pub fn calibrate_and_write(
         None => None,
     };
     let tf_path = dir.join("static_transforms.sh");
-    let mut tf = String::from("#!/bin/sh\n# One static transform per calibrated LiDAR: camera optical frame -> LiDAR.\n");
+    let mut tf = String::from(
+        "#!/bin/sh\n# One static transform per calibrated LiDAR: camera optical frame -> LiDAR.\n",
+    );
     for line in static_transform_lines(&report, &cam_spec.frame_id()) {
         tf.push_str(&line);
         tf.push_str(" &\n");
@@ -88,21 +102,44 @@ pub fn calibrate_and_write(
     for pose in &poses {
         let points: Vec<&[nalgebra::Point2<f64>]> = results
             .iter()
-            .map(|r| pose.scan_points.iter().find(|(n, _)| *n == r.name).map(|(_, p)| p.as_slice()).unwrap_or(&[]))
+            .map(|r| {
+                pose.scan_points
+                    .iter()
+                    .find(|(n, _)| *n == r.name)
+                    .map(|(_, p)| p.as_slice())
+                    .unwrap_or(&[])
+            })
             .collect();
         let img = draw_overlay(&pose.image, &results, &points);
-        let p = dir.join("overlays").join(format!("pose_{:03}.png", pose.index));
+        let p = dir
+            .join("overlays")
+            .join(format!("pose_{:03}.png", pose.index));
         if let Some(parent) = p.parent() {
-            std::fs::create_dir_all(parent).map_err(|source| OutputError::Write { path: parent.into(), source })?;
+            std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
+                path: parent.into(),
+                source,
+            })?;
         }
-        img.save(&p).map_err(|source| OutputError::Image { path: p.clone(), source })?;
+        img.save(&p).map_err(|source| OutputError::Image {
+            path: p.clone(),
+            source,
+        })?;
         overlays.push(p);
     }
-    Ok((report, WrittenFiles { rig: out_rig.into(), camera_info, static_transforms: tf_path, overlays }))
+    Ok((
+        report,
+        WrittenFiles {
+            rig: out_rig.into(),
+            camera_info,
+            static_transforms: tf_path,
+            overlays,
+        },
+    ))
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
-    v.map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "-".into())
+    v.map(|x| format!("{x:.digits$}"))
+        .unwrap_or_else(|| "-".into())
 }
 
 /// A short human-readable summary of a report.
@@ -110,7 +147,15 @@ pub fn summary_table(report: &VBoardReport) -> String {
     let mut s = String::new();
     s.push_str(&format!(
         "{:<12} {:>5} {:>5} {:>9} {:>11} {:>10} {:>11} {:>10} {:>12}\n",
-        "lidar", "poses", "corr", "train px", "held-out px", "truth px", "ext held px", "rot deg", "trans cm"
+        "lidar",
+        "poses",
+        "corr",
+        "train px",
+        "held-out px",
+        "truth px",
+        "ext held px",
+        "rot deg",
+        "trans cm"
     ));
     for l in &report.lidars {
         let r = &l.result;
@@ -135,14 +180,20 @@ pub fn summary_table(report: &VBoardReport) -> String {
 pub fn notes(report: &VBoardReport) -> String {
     let mut s = String::new();
     for sk in &report.skipped {
-        s.push_str(&format!("skipped pose {} ({}): {}\n", sk.pose, sk.sensor, sk.reason));
+        s.push_str(&format!(
+            "skipped pose {} ({}): {}\n",
+            sk.pose, sk.sensor, sk.reason
+        ));
     }
     for f in &report.failed {
         s.push_str(&format!("not calibrated: {}\n", f.reason));
     }
     for l in &report.lidars {
         for rj in &l.result.rejected {
-            s.push_str(&format!("{}: pose {} rejected: {}\n", l.result.name, rj.pose, rj.reason));
+            s.push_str(&format!(
+                "{}: pose {} rejected: {}\n",
+                l.result.name, rj.pose, rj.reason
+            ));
         }
         for w in &l.result.warnings {
             s.push_str(&format!("warning: {}: {w}\n", l.result.name));
@@ -170,7 +221,10 @@ pub fn notes(report: &VBoardReport) -> String {
         }
     }
     for pf in &report.proportion_factor {
-        s.push_str(&format!("proportion factor {} / {} (dh {:.3} m), straight ahead:\n", pf.lower, pf.upper, pf.height_difference_m));
+        s.push_str(&format!(
+            "proportion factor {} / {} (dh {:.3} m), straight ahead:\n",
+            pf.lower, pf.upper, pf.height_difference_m
+        ));
         for smp in pf.samples.iter().filter(|x| x.bearing_deg == 0.0) {
             s.push_str(&format!(
                 "  {:.1} m: v {:.1} / {:.1} px, {:.3} mm/px{}\n",
@@ -178,7 +232,9 @@ pub fn notes(report: &VBoardReport) -> String {
                 smp.v_lower_px,
                 smp.v_upper_px,
                 smp.metres_per_px * 1e3,
-                smp.metres_per_px_true.map(|t| format!(" (true {:.3})", t * 1e3)).unwrap_or_default()
+                smp.metres_per_px_true
+                    .map(|t| format!(" (true {:.3})", t * 1e3))
+                    .unwrap_or_default()
             ));
         }
     }

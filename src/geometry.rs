@@ -17,7 +17,9 @@
 //!
 //! Not for: camera models (see [`crate::camera`]) or anything sensor-specific.
 
-use nalgebra::{Isometry3, Matrix3, Point2, Quaternion, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{
+    Isometry3, Matrix3, Point2, Quaternion, Translation3, UnitQuaternion, Vector2, Vector3,
+};
 use serde::{Deserialize, Serialize};
 
 /// A rigid transform `a_from_b` in 3D.
@@ -47,7 +49,10 @@ impl PoseRecord {
         let q = Quaternion::new(w, x, y, z);
         let norm = q.norm();
         if !(norm - 1.0).abs().lt(&1e-3) {
-            return Err(GeometryError::NotUnitQuaternion { quaternion: self.quaternion_xyzw, norm });
+            return Err(GeometryError::NotUnitQuaternion {
+                quaternion: self.quaternion_xyzw,
+                norm,
+            });
         }
         let [tx, ty, tz] = self.translation_m;
         Ok(Isometry3::from_parts(
@@ -88,7 +93,10 @@ pub fn nearest_rotation(m: &Matrix3<f64>) -> UnitQuaternion<f64> {
 }
 
 /// Applies a small rotation vector (axis times angle, radians) on the left of `q`.
-pub fn rotate_by_vector(q: &UnitQuaternion<f64>, rotation_vector: &Vector3<f64>) -> UnitQuaternion<f64> {
+pub fn rotate_by_vector(
+    q: &UnitQuaternion<f64>,
+    rotation_vector: &Vector3<f64>,
+) -> UnitQuaternion<f64> {
     UnitQuaternion::from_scaled_axis(*rotation_vector) * q
 }
 
@@ -108,7 +116,10 @@ impl Line2 {
             return None;
         }
         let normal = Vector2::new(-d.y, d.x) / len;
-        Some(Line2 { normal, offset: normal.dot(&a.coords) })
+        Some(Line2 {
+            normal,
+            offset: normal.dot(&a.coords),
+        })
     }
 
     /// Total-least-squares fit (orthogonal distances) to at least two points; `None` when the
@@ -118,7 +129,9 @@ impl Line2 {
     }
 
     /// Weighted total-least-squares fit.
-    pub fn fit_weighted(points: impl Iterator<Item = (Point2<f64>, f64)> + Clone) -> Option<(Line2, f64)> {
+    pub fn fit_weighted(
+        points: impl Iterator<Item = (Point2<f64>, f64)> + Clone,
+    ) -> Option<(Line2, f64)> {
         let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
         let mut count = 0usize;
         for (p, w) in points.clone() {
@@ -149,7 +162,10 @@ impl Line2 {
         let angle = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
         let dir = Vector2::new(angle.cos(), angle.sin());
         let normal = Vector2::new(-dir.y, dir.x);
-        let line = Line2 { normal, offset: normal.x * mx + normal.y * my };
+        let line = Line2 {
+            normal,
+            offset: normal.x * mx + normal.y * my,
+        };
         let rms = (lambda_min.max(0.0) / sw).sqrt();
         Some((line, rms))
     }
@@ -171,17 +187,26 @@ impl Line2 {
 
     /// Intersection with another line; `None` when they are (nearly) parallel.
     pub fn intersect(&self, other: &Line2) -> Option<Point2<f64>> {
-        let m = nalgebra::Matrix2::new(self.normal.x, self.normal.y, other.normal.x, other.normal.y);
+        let m =
+            nalgebra::Matrix2::new(self.normal.x, self.normal.y, other.normal.x, other.normal.y);
         let det = m.determinant();
         if det.abs() < 1e-9 {
             return None;
         }
-        m.try_inverse().map(|inv| Point2::from(inv * Vector2::new(self.offset, other.offset)))
+        m.try_inverse()
+            .map(|inv| Point2::from(inv * Vector2::new(self.offset, other.offset)))
     }
 
     /// Reverses the orientation so that `p` is on the positive side.
     pub fn oriented_towards(self, p: &Point2<f64>) -> Line2 {
-        if self.signed_distance(p) < 0.0 { Line2 { normal: -self.normal, offset: -self.offset } } else { self }
+        if self.signed_distance(p) < 0.0 {
+            Line2 {
+                normal: -self.normal,
+                offset: -self.offset,
+            }
+        } else {
+            self
+        }
     }
 }
 
@@ -203,7 +228,11 @@ pub fn median(values: &[f64]) -> Option<f64> {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }
 
 #[cfg(test)]
@@ -214,7 +243,10 @@ mod tests {
     #[test]
     fn pose_record_round_trip_and_chain() {
         // base_from_camera for a forward-looking OpenCV camera: z_cam = x_base, x_cam = -y_base.
-        let rec = PoseRecord { translation_m: [0.1, 0.0, 0.27], quaternion_xyzw: [-0.5, 0.5, -0.5, 0.5] };
+        let rec = PoseRecord {
+            translation_m: [0.1, 0.0, 0.27],
+            quaternion_xyzw: [-0.5, 0.5, -0.5, 0.5],
+        };
         let base_from_camera = rec.to_pose().unwrap();
         let forward = base_from_camera.rotation * Vector3::z();
         assert!((forward - Vector3::x()).norm() < 1e-12);
@@ -232,8 +264,14 @@ mod tests {
 
     #[test]
     fn pose_record_rejects_non_unit_quaternion() {
-        let rec = PoseRecord { translation_m: [0.0; 3], quaternion_xyzw: [0.0, 0.0, 0.0, 2.0] };
-        assert!(matches!(rec.to_pose(), Err(GeometryError::NotUnitQuaternion { .. })));
+        let rec = PoseRecord {
+            translation_m: [0.0; 3],
+            quaternion_xyzw: [0.0, 0.0, 0.0, 2.0],
+        };
+        assert!(matches!(
+            rec.to_pose(),
+            Err(GeometryError::NotUnitQuaternion { .. })
+        ));
     }
 
     #[test]
@@ -257,8 +295,12 @@ mod tests {
     #[test]
     fn line_fit_intersection_and_distances() {
         // y = 0.5 x + 1 and y = -2 x + 6 meet at (2, 2).
-        let a: Vec<_> = (0..10).map(|i| Point2::new(i as f64, 0.5 * i as f64 + 1.0)).collect();
-        let b: Vec<_> = (0..10).map(|i| Point2::new(i as f64 * 0.3, -2.0 * i as f64 * 0.3 + 6.0)).collect();
+        let a: Vec<_> = (0..10)
+            .map(|i| Point2::new(i as f64, 0.5 * i as f64 + 1.0))
+            .collect();
+        let b: Vec<_> = (0..10)
+            .map(|i| Point2::new(i as f64 * 0.3, -2.0 * i as f64 * 0.3 + 6.0))
+            .collect();
         let (la, rms_a) = Line2::fit(&a).unwrap();
         let (lb, _) = Line2::fit(&b).unwrap();
         assert!(rms_a < 1e-12);
@@ -272,7 +314,9 @@ mod tests {
     #[test]
     fn line_fit_rms_is_the_orthogonal_residual() {
         // Points alternately 0.1 above and below the x axis.
-        let pts: Vec<_> = (0..20).map(|i| Point2::new(i as f64, if i % 2 == 0 { 0.1 } else { -0.1 })).collect();
+        let pts: Vec<_> = (0..20)
+            .map(|i| Point2::new(i as f64, if i % 2 == 0 { 0.1 } else { -0.1 }))
+            .collect();
         let (line, rms) = Line2::fit(&pts).unwrap();
         assert!((rms - 0.1).abs() < 1e-3, "rms {rms}");
         assert!(line.normal.x.abs() < 1e-2);

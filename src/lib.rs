@@ -14,6 +14,9 @@
 //! Frames, units and pose naming are stated once, in [`geometry`]; every other module follows
 //! them. All arithmetic is `f64`; stored scan ranges are `f32` as in ROS `LaserScan`.
 
+// Paired per-wing and per-axis arrays read more plainly with an index than with zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod calib;
 pub mod camera;
 pub mod demo;

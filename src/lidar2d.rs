@@ -64,8 +64,14 @@ impl LidarModel {
                 angular_step_deg: 360.0 * 5.5 / 2000.0,
                 range_min_m: 0.15,
                 range_max_m: 12.0,
-                typical_noise: RangeNoise { constant_m: 0.0015, per_metre: 0.0017 },
-                datasheet_noise: RangeNoise { constant_m: 0.0, per_metre: 0.01 },
+                typical_noise: RangeNoise {
+                    constant_m: 0.0015,
+                    per_metre: 0.0017,
+                },
+                datasheet_noise: RangeNoise {
+                    constant_m: 0.0,
+                    per_metre: 0.01,
+                },
                 angle_jitter_deg: 0.05,
                 motor_jitter: 0.02,
                 dropout: 0.02,
@@ -75,8 +81,14 @@ impl LidarModel {
                 angular_step_deg: 360.0 * 10.0 / 8000.0,
                 range_min_m: 0.2,
                 range_max_m: 16.0,
-                typical_noise: RangeNoise { constant_m: 0.001, per_metre: 0.0012 },
-                datasheet_noise: RangeNoise { constant_m: 0.0, per_metre: 0.01 },
+                typical_noise: RangeNoise {
+                    constant_m: 0.001,
+                    per_metre: 0.0012,
+                },
+                datasheet_noise: RangeNoise {
+                    constant_m: 0.0,
+                    per_metre: 0.01,
+                },
                 angle_jitter_deg: 0.03,
                 motor_jitter: 0.01,
                 dropout: 0.01,
@@ -86,8 +98,14 @@ impl LidarModel {
                 angular_step_deg: 360.0 * 10.0 / 16000.0,
                 range_min_m: 0.2,
                 range_max_m: 25.0,
-                typical_noise: RangeNoise { constant_m: 0.001, per_metre: 0.001 },
-                datasheet_noise: RangeNoise { constant_m: 0.0, per_metre: 0.01 },
+                typical_noise: RangeNoise {
+                    constant_m: 0.001,
+                    per_metre: 0.001,
+                },
+                datasheet_noise: RangeNoise {
+                    constant_m: 0.0,
+                    per_metre: 0.01,
+                },
                 angle_jitter_deg: 0.02,
                 motor_jitter: 0.01,
                 dropout: 0.01,
@@ -98,8 +116,14 @@ impl LidarModel {
                 range_min_m: 0.1,
                 range_max_m: 40.0,
                 // Time of flight: noise about constant with range.
-                typical_noise: RangeNoise { constant_m: 0.01, per_metre: 0.0 },
-                datasheet_noise: RangeNoise { constant_m: 0.03, per_metre: 0.0 },
+                typical_noise: RangeNoise {
+                    constant_m: 0.01,
+                    per_metre: 0.0,
+                },
+                datasheet_noise: RangeNoise {
+                    constant_m: 0.03,
+                    per_metre: 0.0,
+                },
                 angle_jitter_deg: 0.02,
                 motor_jitter: 0.01,
                 dropout: 0.01,
@@ -167,7 +191,12 @@ impl LaserScan {
             .filter(|&i| self.is_valid(i))
             .map(|i| {
                 let (a, r) = (self.angle(i), self.ranges[i] as f64);
-                ScanPoint { index: i, angle_rad: a, range_m: r, position: Point2::new(r * a.cos(), r * a.sin()) }
+                ScanPoint {
+                    index: i,
+                    angle_rad: a,
+                    range_m: r,
+                    position: Point2::new(r * a.cos(), r * a.sin()),
+                }
             })
             .collect()
     }

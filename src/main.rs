@@ -15,7 +15,11 @@ use lidarcam::session::Session;
 use lidarcam::sim::{NoiseLevel, VBoardSessionConfig, simulate_vboard_session};
 
 #[derive(Parser)]
-#[command(name = "lidarcam", version, about = "2D LiDAR and camera calibration, simulation and mapping for low-cost robots")]
+#[command(
+    name = "lidarcam",
+    version,
+    about = "2D LiDAR and camera calibration, simulation and mapping for low-cost robots"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -97,7 +101,9 @@ fn parse_model(s: &str) -> Result<LidarModel, String> {
         "a2" => Ok(LidarModel::A2),
         "a3" => Ok(LidarModel::A3),
         "s1" => Ok(LidarModel::S1),
-        other => Err(format!("unknown model `{other}`: expected a1, a2, a3 or s1")),
+        other => Err(format!(
+            "unknown model `{other}`: expected a1, a2, a3 or s1"
+        )),
     }
 }
 
@@ -110,19 +116,35 @@ fn print_json(value: &serde_json::Value) -> Result<()> {
 fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Demo { out, seed, poses, json } => {
+        Command::Demo {
+            out,
+            seed,
+            poses,
+            json,
+        } => {
             let start = Instant::now();
             let rig = default_rig();
             let mut cfg = VBoardSessionConfig::new(poses, seed);
             cfg.seed = seed;
             let sim = simulate_vboard_session(&rig, &cfg).context("simulating the session")?;
             let session_dir = out.join("session");
-            let session = Session::write(&session_dir, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
-                .context("writing the simulated session")?;
+            let session = Session::write(
+                &session_dir,
+                &sim.camera,
+                &sim.lidars,
+                &sim.poses,
+                Some(&sim.truth),
+            )
+            .context("writing the simulated session")?;
             let calib_start = Instant::now();
-            let (report, files) = calibrate_and_write(&session, &rig, std::path::Path::new("calib/kobuki-two-rplidar.toml"), &out.join("calibrated-rig.toml"))
-                .map_err(|e| anyhow::anyhow!(e))
-                .context("calibrating")?;
+            let (report, files) = calibrate_and_write(
+                &session,
+                &rig,
+                std::path::Path::new("calib/kobuki-two-rplidar.toml"),
+                &out.join("calibrated-rig.toml"),
+            )
+            .map_err(|e| anyhow::anyhow!(e))
+            .context("calibrating")?;
             let calib_s = calib_start.elapsed().as_secs_f64();
             if json {
                 let mut v = serde_json::to_value(&report)?;
@@ -147,7 +169,18 @@ fn run() -> Result<()> {
                 );
             }
         }
-        Command::Sim { what: SimCommand::Vboard { rig, poses, seed, out, scans, lidar_model, noise } } => {
+        Command::Sim {
+            what:
+                SimCommand::Vboard {
+                    rig,
+                    poses,
+                    seed,
+                    out,
+                    scans,
+                    lidar_model,
+                    noise,
+                },
+        } => {
             let rig_file = Rig::load(&rig)?;
             let mut cfg = VBoardSessionConfig::new(poses, seed);
             cfg.scans_per_pose = scans;
@@ -157,14 +190,29 @@ fn run() -> Result<()> {
                 bail!("--poses must be at least 1");
             }
             let sim = simulate_vboard_session(&rig_file, &cfg).context("simulating the session")?;
-            Session::write(&out, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth)).context("writing the session")?;
-            println!("wrote {} poses to {} (truth in {})", poses, out.display(), out.join(lidarcam::session::TRUTH).display());
+            Session::write(&out, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
+                .context("writing the session")?;
+            println!(
+                "wrote {} poses to {} (truth in {})",
+                poses,
+                out.display(),
+                out.join(lidarcam::session::TRUTH).display()
+            );
         }
-        Command::Calibrate { what: CalibrateCommand::Vboard { rig, data, out, json } } => {
+        Command::Calibrate {
+            what:
+                CalibrateCommand::Vboard {
+                    rig,
+                    data,
+                    out,
+                    json,
+                },
+        } => {
             let rig_file = Rig::load(&rig)?;
             let session = Session::open(&data)?;
             let out = out.unwrap_or_else(|| data.join("calibrated-rig.toml"));
-            let (report, files) = calibrate_and_write(&session, &rig_file, &rig, &out).map_err(|e| anyhow::anyhow!(e))?;
+            let (report, files) = calibrate_and_write(&session, &rig_file, &rig, &out)
+                .map_err(|e| anyhow::anyhow!(e))?;
             if json {
                 let mut v = serde_json::to_value(&report)?;
                 v["files"] = serde_json::to_value(&files)?;
@@ -178,7 +226,11 @@ fn run() -> Result<()> {
                     println!("wrote {}", c.display());
                 }
                 println!("wrote {}", files.static_transforms.display());
-                println!("wrote {} overlays in {}", files.overlays.len(), out.parent().unwrap_or(&out).join("overlays").display());
+                println!(
+                    "wrote {} overlays in {}",
+                    files.overlays.len(),
+                    out.parent().unwrap_or(&out).join("overlays").display()
+                );
             }
             if !report.failed.is_empty() {
                 bail!("{} LiDAR(s) could not be calibrated", report.failed.len());
@@ -192,7 +244,10 @@ fn main() -> ExitCode {
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            if e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)) {
+            if e.chain().any(|c| {
+                c.downcast_ref::<std::io::Error>()
+                    .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            }) {
                 return ExitCode::SUCCESS;
             }
             eprintln!("error: {e:#}");

@@ -34,9 +34,19 @@ pub enum RigError {
         source: toml::de::Error,
     },
     #[error("rig file {path}, line {line}: key `{key}`: {reason}")]
-    Invalid { path: PathBuf, key: String, line: usize, reason: String },
+    Invalid {
+        path: PathBuf,
+        key: String,
+        line: usize,
+        reason: String,
+    },
     #[error("rig file {path} has no {kind} named `{name}` (it has: {available})")]
-    NoSuchSensor { path: PathBuf, kind: &'static str, name: String, available: String },
+    NoSuchSensor {
+        path: PathBuf,
+        kind: &'static str,
+        name: String,
+        available: String,
+    },
     #[error("cannot write rig file {path}")]
     Write {
         path: PathBuf,
@@ -50,13 +60,21 @@ fn positive<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
-        Err(serde::de::Error::custom(format!("must be a positive number, got {v}")))
+        Err(serde::de::Error::custom(format!(
+            "must be a positive number, got {v}"
+        )))
     }
 }
 
 fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
     let v = u32::deserialize(d)?;
-    if v > 0 { Ok(v) } else { Err(serde::de::Error::custom("must be a positive integer, got 0")) }
+    if v > 0 {
+        Ok(v)
+    } else {
+        Err(serde::de::Error::custom(
+            "must be a positive integer, got 0",
+        ))
+    }
 }
 
 /// The mobile base.
@@ -137,12 +155,15 @@ pub struct CameraSpec {
 
 impl CameraSpec {
     pub fn frame_id(&self) -> String {
-        self.frame_id.clone().unwrap_or_else(|| format!("{}_optical_frame", self.name))
+        self.frame_id
+            .clone()
+            .unwrap_or_else(|| format!("{}_optical_frame", self.name))
     }
 
     /// The camera model, when intrinsics are known.
     pub fn model(&self) -> Option<PinholeCamera> {
-        self.intrinsics.map(|i| PinholeCamera::new(self.width, self.height, i))
+        self.intrinsics
+            .map(|i| PinholeCamera::new(self.width, self.height, i))
     }
 }
 
@@ -168,7 +189,8 @@ fn line_of_key(src: &str, key: &str, nth: usize) -> usize {
         .enumerate()
         .filter(|(_, l)| {
             let t = l.trim_start();
-            t.strip_prefix(key).is_some_and(|rest| rest.trim_start().starts_with('='))
+            t.strip_prefix(key)
+                .is_some_and(|rest| rest.trim_start().starts_with('='))
                 || t.starts_with(&format!("[{key}]"))
                 || t.starts_with(&format!("[[{key}]]"))
         })
@@ -180,22 +202,36 @@ fn line_of_key(src: &str, key: &str, nth: usize) -> usize {
 impl Rig {
     /// Parses and checks a rig from TOML text; `path` is only used in messages.
     pub fn from_toml_str(src: &str, path: &Path) -> Result<Rig, RigError> {
-        let rig: Rig = toml::from_str(src).map_err(|source| RigError::Parse { path: path.into(), source })?;
+        let rig: Rig = toml::from_str(src).map_err(|source| RigError::Parse {
+            path: path.into(),
+            source,
+        })?;
         rig.validate(src, path)?;
         Ok(rig)
     }
 
     /// Reads and checks a rig file.
     pub fn load(path: &Path) -> Result<Rig, RigError> {
-        let src = std::fs::read_to_string(path).map_err(|source| RigError::Read { path: path.into(), source })?;
+        let src = std::fs::read_to_string(path).map_err(|source| RigError::Read {
+            path: path.into(),
+            source,
+        })?;
         Self::from_toml_str(&src, path)
     }
 
     /// Writes the rig as TOML, with a header comment.
     pub fn save(&self, path: &Path, header: &str) -> Result<(), RigError> {
         let body = toml::to_string(self).expect("a rig always serialises");
-        let text: String = header.lines().map(|l| format!("# {l}\n")).collect::<String>() + "\n" + &body;
-        std::fs::write(path, text).map_err(|source| RigError::Write { path: path.into(), source })
+        let text: String = header
+            .lines()
+            .map(|l| format!("# {l}\n"))
+            .collect::<String>()
+            + "\n"
+            + &body;
+        std::fs::write(path, text).map_err(|source| RigError::Write {
+            path: path.into(),
+            source,
+        })
     }
 
     fn validate(&self, src: &str, path: &Path) -> Result<(), RigError> {
@@ -206,33 +242,57 @@ impl Rig {
             reason,
         };
         let mut names: Vec<&str> = Vec::new();
-        let sensors = self.lidars.iter().map(|l| &l.name).chain(self.cameras.iter().map(|c| &c.name));
+        let sensors = self
+            .lidars
+            .iter()
+            .map(|l| &l.name)
+            .chain(self.cameras.iter().map(|c| &c.name));
         for (i, name) in sensors.enumerate() {
             if name.is_empty() {
                 return Err(invalid("name", i, "sensor names must not be empty".into()));
             }
             if names.contains(&name.as_str()) {
-                return Err(invalid("name", i, format!("sensor name `{name}` is used twice")));
+                return Err(invalid(
+                    "name",
+                    i,
+                    format!("sensor name `{name}` is used twice"),
+                ));
             }
             names.push(name);
         }
         for (i, l) in self.lidars.iter().enumerate() {
-            l.base_from_lidar
-                .to_pose()
-                .map_err(|e| invalid(&format!("lidar2d.{}.base_from_lidar", l.name), i, e.to_string()))?;
+            l.base_from_lidar.to_pose().map_err(|e| {
+                invalid(
+                    &format!("lidar2d.{}.base_from_lidar", l.name),
+                    i,
+                    e.to_string(),
+                )
+            })?;
         }
         for (i, c) in self.cameras.iter().enumerate() {
-            c.base_from_camera
-                .to_pose()
-                .map_err(|e| invalid(&format!("camera.{}.base_from_camera", c.name), i, e.to_string()))?;
+            c.base_from_camera.to_pose().map_err(|e| {
+                invalid(
+                    &format!("camera.{}.base_from_camera", c.name),
+                    i,
+                    e.to_string(),
+                )
+            })?;
             if let Some(k) = &c.intrinsics
                 && !(k.fx > 0.0 && k.fy > 0.0 && k.fx.is_finite() && k.fy.is_finite())
             {
-                return Err(invalid("fx", i, format!("focal lengths must be positive, got fx {} fy {}", k.fx, k.fy)));
+                return Err(invalid(
+                    "fx",
+                    i,
+                    format!(
+                        "focal lengths must be positive, got fx {} fy {}",
+                        k.fx, k.fy
+                    ),
+                ));
             }
         }
         if let Some(b) = &self.vboard {
-            b.check().map_err(|(key, reason)| invalid(&format!("vboard.{key}"), 0, reason))?;
+            b.check()
+                .map_err(|(key, reason)| invalid(&format!("vboard.{key}"), 0, reason))?;
         }
         Ok(())
     }
@@ -243,34 +303,44 @@ impl Rig {
 
     /// The LiDAR named `name`.
     pub fn lidar(&self, name: &str, path: &Path) -> Result<&Lidar2dSpec, RigError> {
-        self.lidars.iter().find(|l| l.name == name).ok_or_else(|| RigError::NoSuchSensor {
-            path: path.into(),
-            kind: "lidar2d",
-            name: name.into(),
-            available: Self::names(self.lidars.iter().map(|l| &l.name)),
-        })
+        self.lidars
+            .iter()
+            .find(|l| l.name == name)
+            .ok_or_else(|| RigError::NoSuchSensor {
+                path: path.into(),
+                kind: "lidar2d",
+                name: name.into(),
+                available: Self::names(self.lidars.iter().map(|l| &l.name)),
+            })
     }
 
     /// The camera named `name`.
     pub fn camera(&self, name: &str, path: &Path) -> Result<&CameraSpec, RigError> {
-        self.cameras.iter().find(|c| c.name == name).ok_or_else(|| RigError::NoSuchSensor {
-            path: path.into(),
-            kind: "camera",
-            name: name.into(),
-            available: Self::names(self.cameras.iter().map(|c| &c.name)),
-        })
+        self.cameras
+            .iter()
+            .find(|c| c.name == name)
+            .ok_or_else(|| RigError::NoSuchSensor {
+                path: path.into(),
+                kind: "camera",
+                name: name.into(),
+                available: Self::names(self.cameras.iter().map(|c| &c.name)),
+            })
     }
 }
 
 impl Lidar2dSpec {
     pub fn base_from_lidar(&self) -> Pose3 {
-        self.base_from_lidar.to_pose().expect("checked when the rig was loaded")
+        self.base_from_lidar
+            .to_pose()
+            .expect("checked when the rig was loaded")
     }
 }
 
 impl CameraSpec {
     pub fn base_from_camera(&self) -> Pose3 {
-        self.base_from_camera.to_pose().expect("checked when the rig was loaded")
+        self.base_from_camera
+            .to_pose()
+            .expect("checked when the rig was loaded")
     }
 }
 
@@ -279,7 +349,8 @@ pub const DEFAULT_RIG_TOML: &str = include_str!("../calib/kobuki-two-rplidar.tom
 
 /// Parses the embedded default rig.
 pub fn default_rig() -> Rig {
-    Rig::from_toml_str(DEFAULT_RIG_TOML, Path::new("calib/kobuki-two-rplidar.toml")).expect("the embedded rig is valid")
+    Rig::from_toml_str(DEFAULT_RIG_TOML, Path::new("calib/kobuki-two-rplidar.toml"))
+        .expect("the embedded rig is valid")
 }
 
 #[cfg(test)]
@@ -297,14 +368,21 @@ mod tests {
         assert!(cam.intrinsics.is_some());
         assert!((cam.base_from_camera().translation.vector.z - 0.27).abs() < 0.02);
         assert!(rig.vboard.is_some());
-        assert!(rig.lidar("nope", p).unwrap_err().to_string().contains("lidar_low, lidar_high"));
+        assert!(
+            rig.lidar("nope", p)
+                .unwrap_err()
+                .to_string()
+                .contains("lidar_low, lidar_high")
+        );
     }
 
     #[test]
     fn unknown_key_names_key_and_line() {
         let src = DEFAULT_RIG_TOML.replacen("height_m = 0.42", "heigth_m = 0.42", 1);
         let line = src.lines().position(|l| l.contains("heigth_m")).unwrap() + 1;
-        let msg = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err().to_string();
+        let msg = Rig::from_toml_str(&src, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("heigth_m"), "{msg}");
         assert!(msg.contains(&format!("line {line}")), "{msg}");
     }
@@ -312,8 +390,14 @@ mod tests {
     #[test]
     fn bad_value_names_line() {
         let src = DEFAULT_RIG_TOML.replacen("height_m = 0.12", "height_m = -0.12", 1);
-        let line = src.lines().position(|l| l.contains("height_m = -0.12")).unwrap() + 1;
-        let msg = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err().to_string();
+        let line = src
+            .lines()
+            .position(|l| l.contains("height_m = -0.12"))
+            .unwrap()
+            + 1;
+        let msg = Rig::from_toml_str(&src, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("positive"), "{msg}");
         assert!(msg.contains(&format!("line {line}")), "{msg}");
     }
@@ -322,9 +406,14 @@ mod tests {
     fn duplicate_name_and_bad_board_are_refused() {
         let src = DEFAULT_RIG_TOML.replacen("name = \"lidar_high\"", "name = \"lidar_low\"", 1);
         let err = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err();
-        assert!(matches!(&err, RigError::Invalid { key, line, .. } if key == "name" && *line > 1), "{err}");
+        assert!(
+            matches!(&err, RigError::Invalid { key, line, .. } if key == "name" && *line > 1),
+            "{err}"
+        );
         let src = DEFAULT_RIG_TOML.replacen("top_width_m = 1.0", "top_width_m = 0.18", 1);
-        let msg = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err().to_string();
+        let msg = Rig::from_toml_str(&src, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("vboard.top_width_m"), "{msg}");
     }
 

@@ -53,7 +53,11 @@ pub enum SessionError {
         source: toml::de::Error,
     },
     #[error("{path}: expected format `{FORMAT}` version 1, found `{format}` version {version}")]
-    Format { path: PathBuf, format: String, version: u32 },
+    Format {
+        path: PathBuf,
+        format: String,
+        version: u32,
+    },
     #[error("cannot decode image {path}: {source}")]
     Image {
         path: PathBuf,
@@ -67,11 +71,25 @@ pub enum SessionError {
         source: image::ImageError,
     },
     #[error("{path}: not a scan file (line {line}, column {column}): {reason}")]
-    Scans { path: PathBuf, line: usize, column: usize, reason: String },
+    Scans {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        reason: String,
+    },
     #[error("{path}: scan {index} has {ranges} ranges but {intensities} intensities")]
-    ScanShape { path: PathBuf, index: usize, ranges: usize, intensities: usize },
+    ScanShape {
+        path: PathBuf,
+        index: usize,
+        ranges: usize,
+        intensities: usize,
+    },
     #[error("{path}: pose {pose} has no scans for LiDAR `{lidar}`")]
-    MissingLidar { path: PathBuf, pose: usize, lidar: String },
+    MissingLidar {
+        path: PathBuf,
+        pose: usize,
+        lidar: String,
+    },
 }
 
 /// Files of one board pose.
@@ -154,14 +172,23 @@ pub struct Session {
 }
 
 fn read_text(path: &Path) -> Result<String, SessionError> {
-    std::fs::read_to_string(path).map_err(|source| SessionError::Read { path: path.into(), source })
+    std::fs::read_to_string(path).map_err(|source| SessionError::Read {
+        path: path.into(),
+        source,
+    })
 }
 
 fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), SessionError> {
     if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|source| SessionError::Write { path: parent.into(), source })?;
+        std::fs::create_dir_all(parent).map_err(|source| SessionError::Write {
+            path: parent.into(),
+            source,
+        })?;
     }
-    std::fs::write(path, bytes).map_err(|source| SessionError::Write { path: path.into(), source })
+    std::fs::write(path, bytes).map_err(|source| SessionError::Write {
+        path: path.into(),
+        source,
+    })
 }
 
 /// Reads a scan file.
@@ -191,37 +218,66 @@ impl Session {
     pub fn open(dir: &Path) -> Result<Session, SessionError> {
         let path = dir.join(MANIFEST);
         let manifest: Manifest =
-            toml::from_str(&read_text(&path)?).map_err(|source| SessionError::Manifest { path: path.clone(), source })?;
+            toml::from_str(&read_text(&path)?).map_err(|source| SessionError::Manifest {
+                path: path.clone(),
+                source,
+            })?;
         if manifest.format != FORMAT || manifest.version != 1 {
-            return Err(SessionError::Format { path, format: manifest.format, version: manifest.version });
+            return Err(SessionError::Format {
+                path,
+                format: manifest.format,
+                version: manifest.version,
+            });
         }
         let truth_path = dir.join(TRUTH);
         let truth = if truth_path.exists() {
-            Some(toml::from_str(&read_text(&truth_path)?).map_err(|source| SessionError::Truth { path: truth_path, source })?)
+            Some(toml::from_str(&read_text(&truth_path)?).map_err(|source| {
+                SessionError::Truth {
+                    path: truth_path,
+                    source,
+                }
+            })?)
         } else {
             None
         };
-        Ok(Session { dir: dir.into(), manifest, truth })
+        Ok(Session {
+            dir: dir.into(),
+            manifest,
+            truth,
+        })
     }
 
     /// Loads the image and scans of the `i`-th pose of the manifest.
     pub fn load_pose(&self, i: usize) -> Result<PoseData, SessionError> {
         let files = &self.manifest.poses[i];
         let image_path = self.dir.join(&files.image);
-        let bytes = std::fs::read(&image_path).map_err(|source| SessionError::Read { path: image_path.clone(), source })?;
+        let bytes = std::fs::read(&image_path).map_err(|source| SessionError::Read {
+            path: image_path.clone(),
+            source,
+        })?;
         let image = image::load_from_memory(&bytes)
-            .map_err(|source| SessionError::Image { path: image_path, source })?
+            .map_err(|source| SessionError::Image {
+                path: image_path,
+                source,
+            })?
             .to_rgb8();
         let mut scans = BTreeMap::new();
         for lidar in &self.manifest.lidars {
-            let rel = files.scans.get(lidar).ok_or_else(|| SessionError::MissingLidar {
-                path: self.dir.join(MANIFEST),
-                pose: files.index,
-                lidar: lidar.clone(),
-            })?;
+            let rel = files
+                .scans
+                .get(lidar)
+                .ok_or_else(|| SessionError::MissingLidar {
+                    path: self.dir.join(MANIFEST),
+                    pose: files.index,
+                    lidar: lidar.clone(),
+                })?;
             scans.insert(lidar.clone(), read_scans(&self.dir.join(rel))?);
         }
-        Ok(PoseData { index: files.index, image, scans })
+        Ok(PoseData {
+            index: files.index,
+            image,
+            scans,
+        })
     }
 
     /// Writes a whole session (and its truth, when given) into `dir`.
@@ -232,29 +288,61 @@ impl Session {
         poses: &[PoseData],
         truth: Option<&VBoardTruth>,
     ) -> Result<Session, SessionError> {
-        let mut manifest =
-            Manifest { format: FORMAT.into(), version: 1, camera: camera.into(), lidars: lidars.to_vec(), poses: Vec::new() };
+        let mut manifest = Manifest {
+            format: FORMAT.into(),
+            version: 1,
+            camera: camera.into(),
+            lidars: lidars.to_vec(),
+            poses: Vec::new(),
+        };
         for pose in poses {
             let sub = format!("pose_{:03}", pose.index);
             let image_rel = format!("{sub}/{camera}.png");
             let image_path = dir.join(&image_rel);
             if let Some(parent) = image_path.parent() {
-                std::fs::create_dir_all(parent).map_err(|source| SessionError::Write { path: parent.into(), source })?;
+                std::fs::create_dir_all(parent).map_err(|source| SessionError::Write {
+                    path: parent.into(),
+                    source,
+                })?;
             }
-            pose.image.save(&image_path).map_err(|source| SessionError::ImageWrite { path: image_path, source })?;
+            pose.image
+                .save(&image_path)
+                .map_err(|source| SessionError::ImageWrite {
+                    path: image_path,
+                    source,
+                })?;
             let mut scans = BTreeMap::new();
             for (lidar, list) in &pose.scans {
                 let rel = format!("{sub}/{lidar}.json");
-                let json = serde_json::to_vec(&ScanFile { scans: list.clone() }).expect("scans serialise");
+                let json = serde_json::to_vec(&ScanFile {
+                    scans: list.clone(),
+                })
+                .expect("scans serialise");
                 write_bytes(&dir.join(&rel), &json)?;
                 scans.insert(lidar.clone(), rel);
             }
-            manifest.poses.push(PoseFiles { index: pose.index, image: image_rel, scans });
+            manifest.poses.push(PoseFiles {
+                index: pose.index,
+                image: image_rel,
+                scans,
+            });
         }
-        write_bytes(&dir.join(MANIFEST), toml::to_string(&manifest).expect("manifest serialises").as_bytes())?;
+        write_bytes(
+            &dir.join(MANIFEST),
+            toml::to_string(&manifest)
+                .expect("manifest serialises")
+                .as_bytes(),
+        )?;
         if let Some(t) = truth {
-            write_bytes(&dir.join(TRUTH), toml::to_string(t).expect("truth serialises").as_bytes())?;
+            write_bytes(
+                &dir.join(TRUTH),
+                toml::to_string(t).expect("truth serialises").as_bytes(),
+            )?;
         }
-        Ok(Session { dir: dir.into(), manifest, truth: truth.cloned() })
+        Ok(Session {
+            dir: dir.into(),
+            manifest,
+            truth: truth.cloned(),
+        })
     }
 }

@@ -13,10 +13,16 @@ pub fn rig() -> Rig {
 pub fn session(poses: usize, seed: u64) -> Arc<SimulatedSession> {
     static CACHE: OnceLock<Mutex<Vec<((usize, u64), Arc<SimulatedSession>)>>> = OnceLock::new();
     let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
-    if let Some((_, s)) = cache.lock().unwrap().iter().find(|(k, _)| *k == (poses, seed)) {
+    if let Some((_, s)) = cache
+        .lock()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| *k == (poses, seed))
+    {
         return s.clone();
     }
-    let s = Arc::new(simulate_vboard_session(&rig(), &VBoardSessionConfig::new(poses, seed)).unwrap());
+    let s =
+        Arc::new(simulate_vboard_session(&rig(), &VBoardSessionConfig::new(poses, seed)).unwrap());
     cache.lock().unwrap().push(((poses, seed), s.clone()));
     s
 }

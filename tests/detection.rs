@@ -13,7 +13,8 @@ fn scan_detection_finds_apex_and_ends_near_truth() {
     let mut end_err = Vec::new();
     for pose in &s.poses {
         for lidar in &s.lidars {
-            let det = detect_in_scans(&pose.scans[lidar], &board, &ScanDetectorConfig::default()).unwrap();
+            let det = detect_in_scans(&pose.scans[lidar], &board, &ScanDetectorConfig::default())
+                .unwrap();
             let (apex, ends, _) = true_crossings(&s.truth, lidar, pose.index).unwrap();
             apex_err.push((det.apex - apex).norm());
             for w in 0..2 {
@@ -32,7 +33,11 @@ fn scan_detection_finds_apex_and_ends_near_truth() {
     }
     let max_apex = apex_err.iter().cloned().fold(0.0, f64::max);
     let rms_end = lidarcam::geometry::rms(end_err.iter().copied());
-    assert!(max_apex < 0.006, "apex error up to {:.1} mm", max_apex * 1e3);
+    assert!(
+        max_apex < 0.006,
+        "apex error up to {:.1} mm",
+        max_apex * 1e3
+    );
     assert!(rms_end < 0.006, "end RMS error {:.1} mm", rms_end * 1e3);
 }
 
@@ -47,14 +52,27 @@ fn image_detection_finds_corners_near_truth() {
     let base_from_camera = s.truth.base_from_camera.to_pose().unwrap();
     let mut errs = Vec::new();
     for pose in &s.poses {
-        let det = detect_in_image(&pose.image, rig.vboard.as_ref().unwrap(), Some(&cam), &ImageDetectorConfig::default()).unwrap();
-        let camera_from_board = base_from_camera.inverse() * s.truth.poses[pose.index].base_from_board.to_pose().unwrap();
+        let det = detect_in_image(
+            &pose.image,
+            rig.vboard.as_ref().unwrap(),
+            Some(&cam),
+            &ImageDetectorConfig::default(),
+        )
+        .unwrap();
+        let camera_from_board = base_from_camera.inverse()
+            * s.truth.poses[pose.index].base_from_board.to_pose().unwrap();
         for wing in Wing::BOTH {
             for (i, c) in board.wing_corners().iter().enumerate() {
-                let truth = cam.project(&(camera_from_board * board.board_point(wing, c))).unwrap();
+                let truth = cam
+                    .project(&(camera_from_board * board.board_point(wing, c)))
+                    .unwrap();
                 let e = (det.wings[wing.index()].corners_px[i] - truth).norm();
                 errs.push(e);
-                eprintln!("pose {} {wing:?} corner {i}: {e:.3} px (samples {:?})", pose.index, det.wings[wing.index()].edge_samples);
+                eprintln!(
+                    "pose {} {wing:?} corner {i}: {e:.3} px (samples {:?})",
+                    pose.index,
+                    det.wings[wing.index()].edge_samples
+                );
             }
         }
     }
@@ -63,4 +81,3 @@ fn image_detection_finds_corners_near_truth() {
     eprintln!("corner RMS {rms:.3} px, max {max:.3} px");
     assert!(rms < 0.3, "corner RMS {rms:.3} px");
 }
-

@@ -11,8 +11,15 @@ use crate::common;
 fn calibrate(seed: u64) -> VBoardReport {
     let sim = common::session(15, seed);
     let dir = tempdir(&format!("e2e-{seed}"));
-    let session = Session::write(&dir, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth)).unwrap();
-    let (report, _) = calibrate_session(&session, &common::rig(), Path::new("rig.toml"), &VBoardCalibrationConfig::default()).unwrap();
+    let session =
+        Session::write(&dir, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth)).unwrap();
+    let (report, _) = calibrate_session(
+        &session,
+        &common::rig(),
+        Path::new("rig.toml"),
+        &VBoardCalibrationConfig::default(),
+    )
+    .unwrap();
     std::fs::remove_dir_all(&dir).ok();
     report
 }
@@ -27,19 +34,36 @@ pub fn tempdir(name: &str) -> std::path::PathBuf {
 fn five_seeds_meet_the_accuracy_targets() {
     let reports: Vec<VBoardReport> = (1..=5).map(calibrate).collect();
     for name in ["lidar_low", "lidar_high"] {
-        let per: Vec<_> = reports.iter().map(|r| r.lidars.iter().find(|l| l.result.name == name).unwrap()).collect();
-        let pick = |f: &dyn Fn(&lidarcam::calib::session::LidarReport) -> f64| median(&per.iter().map(|l| f(l)).collect::<Vec<_>>()).unwrap();
+        let per: Vec<_> = reports
+            .iter()
+            .map(|r| r.lidars.iter().find(|l| l.result.name == name).unwrap())
+            .collect();
+        let pick = |f: &dyn Fn(&lidarcam::calib::session::LidarReport) -> f64| {
+            median(&per.iter().map(|l| f(l)).collect::<Vec<_>>()).unwrap()
+        };
         let heldout = pick(&|l| l.result.heldout_rms_px);
         let truth_px = pick(&|l| l.truth.as_ref().unwrap().heldout_truth_rms_px);
         let rot = pick(&|l| l.truth.as_ref().unwrap().rotation_error_deg.unwrap());
         let trans = pick(&|l| l.truth.as_ref().unwrap().translation_error_cm.unwrap());
-        eprintln!("{name}: median held-out {heldout:.2} px, vs truth {truth_px:.2} px, rotation {rot:.3} deg, translation {trans:.2} cm");
+        eprintln!(
+            "{name}: median held-out {heldout:.2} px, vs truth {truth_px:.2} px, rotation {rot:.3} deg, translation {trans:.2} cm"
+        );
         for l in &per {
-            assert!(l.result.poses_used >= 13, "{name}: only {} of 15 simulated poses usable", l.result.poses_used);
-            assert!(l.result.train_rms_px <= l.result.heldout_rms_px + 0.05, "held-out error is not below the training error");
+            assert!(
+                l.result.poses_used >= 13,
+                "{name}: only {} of 15 simulated poses usable",
+                l.result.poses_used
+            );
+            assert!(
+                l.result.train_rms_px <= l.result.heldout_rms_px + 0.05,
+                "held-out error is not below the training error"
+            );
         }
         assert!(heldout <= 1.5, "{name}: held-out RMS {heldout:.2} px");
-        assert!(truth_px <= 1.0, "{name}: error against the true projection {truth_px:.2} px");
+        assert!(
+            truth_px <= 1.0,
+            "{name}: error against the true projection {truth_px:.2} px"
+        );
         assert!(rot <= 0.3, "{name}: rotation error {rot:.3} deg");
         assert!(trans <= 1.5, "{name}: translation error {trans:.2} cm");
     }
@@ -47,7 +71,12 @@ fn five_seeds_meet_the_accuracy_targets() {
     for r in &reports {
         for s in &r.proportion_factor[0].samples {
             let t = s.metres_per_px_true.unwrap();
-            assert!((s.metres_per_px - t).abs() / t < 0.05, "proportion factor {} vs true {t} at {} m", s.metres_per_px, s.range_m);
+            assert!(
+                (s.metres_per_px - t).abs() / t < 0.05,
+                "proportion factor {} vs true {t} at {} m",
+                s.metres_per_px,
+                s.range_m
+            );
         }
     }
 }

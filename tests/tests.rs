@@ -1,5 +1,7 @@
 //! Integration tests: one binary, modules by concern.
 
+#![allow(clippy::needless_range_loop, clippy::type_complexity)]
+
 mod bad_input;
 mod common;
 mod detection;

@@ -11,9 +11,17 @@ use crate::geometry::{Pose3, nearest_rotation, rotate_by_vector};
 
 /// `camera_from_plane` from a homography mapping plane points (metres) to ideal pixels;
 /// `sample` is a plane point that must lie in front of the camera.
-pub fn pose_from_homography(h: &Matrix3<f64>, k: &Matrix3<f64>, sample: &Point2<f64>) -> Option<Pose3> {
+pub fn pose_from_homography(
+    h: &Matrix3<f64>,
+    k: &Matrix3<f64>,
+    sample: &Point2<f64>,
+) -> Option<Pose3> {
     let m = k.try_inverse()? * h;
-    let (m1, m2, m3) = (m.column(0).into_owned(), m.column(1).into_owned(), m.column(2).into_owned());
+    let (m1, m2, m3) = (
+        m.column(0).into_owned(),
+        m.column(1).into_owned(),
+        m.column(2).into_owned(),
+    );
     let mut lambda = 2.0 / (m1.norm() + m2.norm());
     if !lambda.is_finite() {
         return None;
@@ -23,7 +31,10 @@ pub fn pose_from_homography(h: &Matrix3<f64>, k: &Matrix3<f64>, sample: &Point2<
     }
     let (r1, r2) = (m1 * lambda, m2 * lambda);
     let r = Matrix3::from_columns(&[r1, r2, r1.cross(&r2)]);
-    Some(Pose3::from_parts(Translation3::from(m3 * lambda), nearest_rotation(&r)))
+    Some(Pose3::from_parts(
+        Translation3::from(m3 * lambda),
+        nearest_rotation(&r),
+    ))
 }
 
 /// Result of [`refine_pose`].
@@ -55,13 +66,26 @@ pub fn refine_pose(initial: &Pose3, residuals: &dyn Fn(&Pose3) -> DVector<f64>) 
     let m = j.nrows();
     let dof = m.saturating_sub(6).max(1) as f64;
     let chi2 = 2.0 * report.cost / dof;
-    let covariance = (j.transpose() * &j).try_inverse().map(|c| c * chi2.max(1e-12)).unwrap_or_else(|| DMatrix::from_element(6, 6, f64::INFINITY));
-    PoseRefinement { pose, report, covariance, residuals: m }
+    let covariance = (j.transpose() * &j)
+        .try_inverse()
+        .map(|c| c * chi2.max(1e-12))
+        .unwrap_or_else(|| DMatrix::from_element(6, 6, f64::INFINITY));
+    PoseRefinement {
+        pose,
+        report,
+        covariance,
+        residuals: m,
+    }
 }
 
 /// Refines `camera_from_plane` on the reprojection error of plane points (metres) against ideal
 /// pixels.
-pub fn refine_plane_pose(k: &Matrix3<f64>, plane: &[Point2<f64>], pixels: &[Point2<f64>], initial: &Pose3) -> PoseRefinement {
+pub fn refine_plane_pose(
+    k: &Matrix3<f64>,
+    plane: &[Point2<f64>],
+    pixels: &[Point2<f64>],
+    initial: &Pose3,
+) -> PoseRefinement {
     let residuals = |pose: &Pose3| {
         let mut r = DVector::zeros(2 * plane.len());
         for (i, (p, uv)) in plane.iter().zip(pixels).enumerate() {
@@ -89,13 +113,19 @@ mod tests {
             UnitQuaternion::from_scaled_axis(Vector3::new(1.5, -0.1, 0.05)),
         );
         let r = truth.rotation.to_rotation_matrix().into_inner();
-        let h = k * Matrix3::from_columns(&[r.column(0).into_owned(), r.column(1).into_owned(), truth.translation.vector]);
+        let h = k * Matrix3::from_columns(&[
+            r.column(0).into_owned(),
+            r.column(1).into_owned(),
+            truth.translation.vector,
+        ]);
         // Any scale, either sign.
         let pose = pose_from_homography(&(h * -3.7), &k, &Point2::new(2.0, 0.0)).unwrap();
         assert!(rotation_error_deg(&pose.rotation, &truth.rotation) < 1e-9);
         assert!((pose.translation.vector - truth.translation.vector).norm() < 1e-12);
         // Refinement from a perturbed start on exact points returns to the truth.
-        let plane: Vec<Point2<f64>> = (0..12).map(|i| Point2::new(1.0 + 0.2 * (i % 4) as f64, -0.5 + 0.3 * (i / 4) as f64)).collect();
+        let plane: Vec<Point2<f64>> = (0..12)
+            .map(|i| Point2::new(1.0 + 0.2 * (i % 4) as f64, -0.5 + 0.3 * (i / 4) as f64))
+            .collect();
         let pixels: Vec<Point2<f64>> = plane
             .iter()
             .map(|p| {

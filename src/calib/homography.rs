@@ -26,25 +26,48 @@ pub fn apply(h: &Matrix3<f64>, p: &Point2<f64>) -> Point2<f64> {
 
 /// Scales `h` so that its last element is 1 (when it is not near 0).
 pub fn normalized(h: &Matrix3<f64>) -> Matrix3<f64> {
-    if h[(2, 2)].abs() > 1e-12 { h / h[(2, 2)] } else { h / h.norm() }
+    if h[(2, 2)].abs() > 1e-12 {
+        h / h[(2, 2)]
+    } else {
+        h / h.norm()
+    }
 }
 
 /// Hartley's conditioning: translate to the centroid, scale to mean distance sqrt(2).
 fn conditioner(points: &[Point2<f64>]) -> Option<Matrix3<f64>> {
     let n = points.len() as f64;
-    let c = points.iter().fold(Vector3::zeros(), |a, p| a + Vector3::new(p.x, p.y, 0.0)) / n;
-    let mean_dist = points.iter().map(|p| ((p.x - c.x).powi(2) + (p.y - c.y).powi(2)).sqrt()).sum::<f64>() / n;
+    let c = points
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + Vector3::new(p.x, p.y, 0.0))
+        / n;
+    let mean_dist = points
+        .iter()
+        .map(|p| ((p.x - c.x).powi(2) + (p.y - c.y).powi(2)).sqrt())
+        .sum::<f64>()
+        / n;
     if mean_dist < 1e-12 {
         return None;
     }
     let s = std::f64::consts::SQRT_2 / mean_dist;
-    Some(Matrix3::new(s, 0.0, -s * c.x, 0.0, s, -s * c.y, 0.0, 0.0, 1.0))
+    Some(Matrix3::new(
+        s,
+        0.0,
+        -s * c.x,
+        0.0,
+        s,
+        -s * c.y,
+        0.0,
+        0.0,
+        1.0,
+    ))
 }
 
 /// Normalised direct linear transform from at least four correspondences `src[i] -> dst[i]`.
 pub fn dlt(src: &[Point2<f64>], dst: &[Point2<f64>]) -> Result<Matrix3<f64>, HomographyError> {
     if src.len() < 4 || src.len() != dst.len() {
-        return Err(HomographyError::TooFew { actual: src.len().min(dst.len()) });
+        return Err(HomographyError::TooFew {
+            actual: src.len().min(dst.len()),
+        });
     }
     let ts = conditioner(src).ok_or(HomographyError::Degenerate)?;
     let td = conditioner(dst).ok_or(HomographyError::Degenerate)?;
@@ -65,7 +88,11 @@ pub fn dlt(src: &[Point2<f64>], dst: &[Point2<f64>]) -> Result<Matrix3<f64>, Hom
     let svd = a.svd(false, true);
     let v_t = svd.v_t.ok_or(HomographyError::Degenerate)?;
     let sv = &svd.singular_values;
-    let (imin, _) = sv.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).ok_or(HomographyError::Degenerate)?;
+    let (imin, _) = sv
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .ok_or(HomographyError::Degenerate)?;
     // A second near-zero singular value means the null space is not unique: degenerate data.
     let mut sorted: Vec<f64> = sv.iter().copied().collect();
     sorted.sort_by(|a, b| a.total_cmp(b));
@@ -121,7 +148,10 @@ pub fn ransac(
         let d: Vec<Point2<f64>> = idx.iter().map(|i| dst[i]).collect();
         let Ok(h) = dlt(&s, &d) else { continue };
         let sc = score(&h);
-        if best.as_ref().is_none_or(|b| sc.0 > b.0 || (sc.0 == b.0 && sc.1 < b.1)) {
+        if best
+            .as_ref()
+            .is_none_or(|b| sc.0 > b.0 || (sc.0 == b.0 && sc.1 < b.1))
+        {
             best = Some(sc);
         }
     }
@@ -130,13 +160,25 @@ pub fn ransac(
     let d: Vec<Point2<f64>> = (0..n).filter(|&i| inliers[i]).map(|i| dst[i]).collect();
     let h = dlt(&s, &d)?;
     let (_, _, inliers) = score(&h);
-    Ok(RansacResult { homography: h, inliers })
+    Ok(RansacResult {
+        homography: h,
+        inliers,
+    })
 }
 
 /// The 8 free parameters of a homography with `H[(2, 2)] = 1`.
 pub fn to_params(h: &Matrix3<f64>) -> [f64; 8] {
     let h = normalized(h);
-    [h[(0, 0)], h[(0, 1)], h[(0, 2)], h[(1, 0)], h[(1, 1)], h[(1, 2)], h[(2, 0)], h[(2, 1)]]
+    [
+        h[(0, 0)],
+        h[(0, 1)],
+        h[(0, 2)],
+        h[(1, 0)],
+        h[(1, 1)],
+        h[(1, 2)],
+        h[(2, 0)],
+        h[(2, 1)],
+    ]
 }
 
 pub fn from_params(p: &[f64]) -> Matrix3<f64> {
@@ -145,10 +187,17 @@ pub fn from_params(p: &[f64]) -> Matrix3<f64> {
 
 /// Levenberg-Marquardt on the pixel reprojection error `|H src - dst|`, from `initial`.
 /// Parameters live in Hartley-conditioned coordinates, so that their scales are alike.
-pub fn refine(src: &[Point2<f64>], dst: &[Point2<f64>], initial: &Matrix3<f64>) -> Result<(Matrix3<f64>, lm::LmReport), HomographyError> {
+pub fn refine(
+    src: &[Point2<f64>],
+    dst: &[Point2<f64>],
+    initial: &Matrix3<f64>,
+) -> Result<(Matrix3<f64>, lm::LmReport), HomographyError> {
     let ts = conditioner(src).ok_or(HomographyError::Degenerate)?;
     let td = conditioner(dst).ok_or(HomographyError::Degenerate)?;
-    let (ts_inv, td_inv) = (ts.try_inverse().ok_or(HomographyError::Degenerate)?, td.try_inverse().ok_or(HomographyError::Degenerate)?);
+    let (ts_inv, td_inv) = (
+        ts.try_inverse().ok_or(HomographyError::Degenerate)?,
+        td.try_inverse().ok_or(HomographyError::Degenerate)?,
+    );
     let hn0 = normalized(&(td * initial * ts_inv));
     let f = |x: &DVector<f64>| {
         let h = td_inv * from_params(x.as_slice()) * ts;
@@ -179,7 +228,11 @@ mod tests {
     }
 
     fn grid() -> Vec<Point2<f64>> {
-        (0..5).flat_map(|i| (0..4).map(move |j| Point2::new(-0.8 + 0.4 * i as f64, -0.6 + 0.4 * j as f64))).collect()
+        (0..5)
+            .flat_map(|i| {
+                (0..4).map(move |j| Point2::new(-0.8 + 0.4 * i as f64, -0.6 + 0.4 * j as f64))
+            })
+            .collect()
     }
 
     #[test]
@@ -201,20 +254,35 @@ mod tests {
 
     #[test]
     fn collinear_points_are_degenerate() {
-        let src: Vec<_> = (0..6).map(|i| Point2::new(i as f64, 2.0 * i as f64)).collect();
-        let dst: Vec<_> = (0..6).map(|i| Point2::new(10.0 * i as f64, 5.0 * i as f64)).collect();
+        let src: Vec<_> = (0..6)
+            .map(|i| Point2::new(i as f64, 2.0 * i as f64))
+            .collect();
+        let dst: Vec<_> = (0..6)
+            .map(|i| Point2::new(10.0 * i as f64, 5.0 * i as f64))
+            .collect();
         assert_eq!(dlt(&src, &dst), Err(HomographyError::Degenerate));
-        assert_eq!(dlt(&src[..3], &dst[..3]), Err(HomographyError::TooFew { actual: 3 }));
+        assert_eq!(
+            dlt(&src[..3], &dst[..3]),
+            Err(HomographyError::TooFew { actual: 3 })
+        );
     }
 
     #[test]
     fn ransac_rejects_outliers_and_lm_reaches_the_noise_floor() {
         let h = closed_form();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let src: Vec<_> = (0..60).map(|_| Point2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0))).collect();
+        let src: Vec<_> = (0..60)
+            .map(|_| Point2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+            .collect();
         let mut dst: Vec<_> = src
             .iter()
-            .map(|p| apply(&h, p) + nalgebra::Vector2::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5)))
+            .map(|p| {
+                apply(&h, p)
+                    + nalgebra::Vector2::new(
+                        rng.random_range(-0.5..0.5),
+                        rng.random_range(-0.5..0.5),
+                    )
+            })
             .collect();
         for d in dst.iter_mut().take(8) {
             *d += nalgebra::Vector2::new(40.0, -25.0);
@@ -222,11 +290,17 @@ mod tests {
         let r = ransac(&src, &dst, 3.0, 200, &mut rng).unwrap();
         assert!(r.inliers[..8].iter().all(|i| !i));
         assert_eq!(r.inliers[8..].iter().filter(|i| **i).count(), 52);
-        let (s, d): (Vec<_>, Vec<_>) = (0..60).filter(|&i| r.inliers[i]).map(|i| (src[i], dst[i])).unzip();
+        let (s, d): (Vec<_>, Vec<_>) = (0..60)
+            .filter(|&i| r.inliers[i])
+            .map(|i| (src[i], dst[i]))
+            .unzip();
         let (refined, report) = refine(&s, &d, &r.homography).unwrap();
         assert!(report.converged);
         // Uniform noise of +-0.5 px per axis: the fit must be far closer to the truth than that.
-        let err: f64 = grid().iter().map(|p| (apply(&refined, p) - apply(&h, p)).norm()).fold(0.0, f64::max);
+        let err: f64 = grid()
+            .iter()
+            .map(|p| (apply(&refined, p) - apply(&h, p)).norm())
+            .fold(0.0, f64::max);
         assert!(err < 0.25, "max error against truth {err} px");
     }
 }

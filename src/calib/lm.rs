@@ -27,7 +27,10 @@ struct Problem<'a> {
 }
 
 /// Jacobian of `f` at `x` by central differences.
-pub fn numeric_jacobian(f: &dyn Fn(&DVector<f64>) -> DVector<f64>, x: &DVector<f64>) -> DMatrix<f64> {
+pub fn numeric_jacobian(
+    f: &dyn Fn(&DVector<f64>) -> DVector<f64>,
+    x: &DVector<f64>,
+) -> DMatrix<f64> {
     let r0 = f(x);
     let mut j = DMatrix::zeros(r0.len(), x.len());
     for k in 0..x.len() {

@@ -8,8 +8,8 @@ use nalgebra::{Point2, Point3};
 use serde::Serialize;
 
 use crate::calib::vboard::{
-    CalibError, LidarCalibrationResult, PoseObservation, TruthComparison, VBoardCalibrationConfig, calibrate_lidar,
-    compare_with_truth,
+    CalibError, LidarCalibrationResult, PoseObservation, TruthComparison, VBoardCalibrationConfig,
+    calibrate_lidar, compare_with_truth,
 };
 use crate::camera::PinholeCamera;
 use crate::geometry::{Pose3, PoseRecord};
@@ -101,7 +101,10 @@ pub fn calibrate_session(
     rig_path: &Path,
     cfg: &VBoardCalibrationConfig,
 ) -> Result<(VBoardReport, Vec<LoadedPose>), SessionCalibrationError> {
-    let board = rig.vboard.as_ref().ok_or(SessionCalibrationError::NoBoard)?;
+    let board = rig
+        .vboard
+        .as_ref()
+        .ok_or(SessionCalibrationError::NoBoard)?;
     let cam_spec = rig.camera(&session.manifest.camera, rig_path)?;
     for name in &session.manifest.lidars {
         rig.lidar(name, rig_path)?;
@@ -109,24 +112,49 @@ pub fn calibrate_session(
     let camera: Option<PinholeCamera> = cam_spec.model();
     let mut skipped = Vec::new();
     let mut images = Vec::new();
-    let mut scans_by_lidar: Vec<Vec<(usize, crate::vboard::scan::ScanBoardDetection)>> = vec![Vec::new(); session.manifest.lidars.len()];
+    let mut scans_by_lidar: Vec<Vec<(usize, crate::vboard::scan::ScanBoardDetection)>> =
+        vec![Vec::new(); session.manifest.lidars.len()];
     let mut loaded = Vec::new();
     for i in 0..session.manifest.poses.len() {
         let pose = session.load_pose(i)?;
-        match detect_in_image(&pose.image, board, camera.as_ref(), &ImageDetectorConfig::default()) {
+        match detect_in_image(
+            &pose.image,
+            board,
+            camera.as_ref(),
+            &ImageDetectorConfig::default(),
+        ) {
             Ok(d) => images.push((pose.index, d)),
-            Err(e) => skipped.push(SkippedPose { pose: pose.index, sensor: session.manifest.camera.clone(), reason: e.to_string() }),
+            Err(e) => skipped.push(SkippedPose {
+                pose: pose.index,
+                sensor: session.manifest.camera.clone(),
+                reason: e.to_string(),
+            }),
         }
         let mut points = Vec::new();
         for (l, name) in session.manifest.lidars.iter().enumerate() {
             let scans = &pose.scans[name];
             match detect_in_scans(scans, board, &ScanDetectorConfig::default()) {
                 Ok(d) => scans_by_lidar[l].push((pose.index, d)),
-                Err(e) => skipped.push(SkippedPose { pose: pose.index, sensor: name.clone(), reason: e.to_string() }),
+                Err(e) => skipped.push(SkippedPose {
+                    pose: pose.index,
+                    sensor: name.clone(),
+                    reason: e.to_string(),
+                }),
             }
-            points.push((name.clone(), scans.iter().flat_map(|s| s.points()).map(|p| p.position).collect()));
+            points.push((
+                name.clone(),
+                scans
+                    .iter()
+                    .flat_map(|s| s.points())
+                    .map(|p| p.position)
+                    .collect(),
+            ));
         }
-        loaded.push(LoadedPose { index: pose.index, image: pose.image, scan_points: points });
+        loaded.push(LoadedPose {
+            index: pose.index,
+            image: pose.image,
+            scan_points: points,
+        });
     }
 
     let mut lidars = Vec::new();
@@ -136,13 +164,21 @@ pub fn calibrate_session(
             .iter()
             .filter_map(|(pose, scan)| {
                 let image = images.iter().find(|(p, _)| p == pose).map(|(_, d)| d)?;
-                Some(PoseObservation { pose: *pose, scan: scan.clone(), image })
+                Some(PoseObservation {
+                    pose: *pose,
+                    scan: scan.clone(),
+                    image,
+                })
             })
             .collect();
         let result = match calibrate_lidar(name, &observations, board, camera.as_ref(), cfg) {
             Ok(r) => r,
             Err(e) => {
-                failed.push(SkippedPose { pose: usize::MAX, sensor: name.clone(), reason: e.to_string() });
+                failed.push(SkippedPose {
+                    pose: usize::MAX,
+                    sensor: name.clone(),
+                    reason: e.to_string(),
+                });
                 continue;
             }
         };
@@ -155,18 +191,32 @@ pub fn calibrate_session(
                 .filter(|o| result.poses.contains(&o.pose))
                 .flat_map(|o| [o.scan.ends[0], o.scan.apex, o.scan.ends[1]])
                 .collect();
-            let true_pixel = |q: &Point2<f64>| true_cam.project(&(camera_from_lidar * Point3::new(q.x, q.y, 0.0)));
-            Some(compare_with_truth(&result, &used, &true_pixel, Some(&camera_from_lidar), (cam_spec.width, cam_spec.height), t.seed))
+            let true_pixel = |q: &Point2<f64>| {
+                true_cam.project(&(camera_from_lidar * Point3::new(q.x, q.y, 0.0)))
+            };
+            Some(compare_with_truth(
+                &result,
+                &used,
+                &true_pixel,
+                Some(&camera_from_lidar),
+                (cam_spec.width, cam_spec.height),
+                t.seed,
+            ))
         });
         lidars.push(LidarReport { result, truth });
     }
     if lidars.is_empty() {
         return Err(SessionCalibrationError::Failed {
             lidars: failed.len(),
-            details: failed.iter().map(|f| format!("  {}", f.reason)).collect::<Vec<_>>().join("\n"),
+            details: failed
+                .iter()
+                .map(|f| format!("  {}", f.reason))
+                .collect::<Vec<_>>()
+                .join("\n"),
         });
     }
-    let proportion_factor = proportion_factors(rig, rig_path, &lidars, session, cam_spec.base_from_camera())?;
+    let proportion_factor =
+        proportion_factors(rig, rig_path, &lidars, session, cam_spec.base_from_camera())?;
     let report = VBoardReport {
         camera: session.manifest.camera.clone(),
         poses_total: session.manifest.poses.len(),
@@ -179,8 +229,16 @@ pub fn calibrate_session(
 }
 
 /// `base_from_lidar` as calibrated (through the camera's nominal mounting), or nominal.
-fn calibrated_base_from_lidar(nominal: &Pose3, base_from_camera: &Pose3, result: &LidarCalibrationResult) -> Pose3 {
-    result.extrinsic.as_ref().map(|e| base_from_camera * e.camera_from_lidar).unwrap_or(*nominal)
+fn calibrated_base_from_lidar(
+    nominal: &Pose3,
+    base_from_camera: &Pose3,
+    result: &LidarCalibrationResult,
+) -> Pose3 {
+    result
+        .extrinsic
+        .as_ref()
+        .map(|e| base_from_camera * e.camera_from_lidar)
+        .unwrap_or(*nominal)
 }
 
 fn proportion_factors(
@@ -193,7 +251,11 @@ fn proportion_factors(
     let mut by_height: Vec<(&LidarReport, f64, Pose3)> = Vec::new();
     for l in lidars {
         let spec = rig.lidar(&l.result.name, rig_path)?;
-        by_height.push((l, spec.height_m, calibrated_base_from_lidar(&spec.base_from_lidar(), &base_from_camera, &l.result)));
+        by_height.push((
+            l,
+            spec.height_m,
+            calibrated_base_from_lidar(&spec.base_from_lidar(), &base_from_camera, &l.result),
+        ));
     }
     by_height.sort_by(|a, b| a.1.total_cmp(&b.1));
     let truth = session.truth.as_ref();
@@ -205,14 +267,18 @@ fn proportion_factors(
         for range in [1.0, 1.5, 2.0, 2.5, 3.0] {
             for bearing in [-20.0f64, 0.0, 20.0] {
                 let b = bearing.to_radians();
-                let (x, y) = (base_from_camera.translation.x + range * b.cos(), base_from_camera.translation.y + range * b.sin());
+                let (x, y) = (
+                    base_from_camera.translation.x + range * b.cos(),
+                    base_from_camera.translation.y + range * b.sin(),
+                );
                 let in_lidar = |base_from_lidar: &Pose3, h: f64| {
                     let p = base_from_lidar.inverse() * Point3::new(x, y, h);
                     Point2::new(p.x, p.y)
                 };
-                let (Some(uv_lo), Some(uv_up)) =
-                    (lo.result.pixel(&in_lidar(base_from_lo, *h_lo)), up.result.pixel(&in_lidar(base_from_up, *h_up)))
-                else {
+                let (Some(uv_lo), Some(uv_up)) = (
+                    lo.result.pixel(&in_lidar(base_from_lo, *h_lo)),
+                    up.result.pixel(&in_lidar(base_from_up, *h_up)),
+                ) else {
                     continue;
                 };
                 let k = dh / (uv_lo.y - uv_up.y);
@@ -221,10 +287,20 @@ fn proportion_factors(
                     let camera_from_base = t.base_from_camera.to_pose().ok()?.inverse();
                     // Where the vertical line at (x, y) truly crosses each scan plane.
                     let crossing = |name: &str| -> Option<(f64, f64)> {
-                        let p = t.lidars.iter().find(|l| l.name == name)?.base_from_lidar.to_pose().ok()?;
+                        let p = t
+                            .lidars
+                            .iter()
+                            .find(|l| l.name == name)?
+                            .base_from_lidar
+                            .to_pose()
+                            .ok()?;
                         let n = p.rotation * nalgebra::Vector3::z();
-                        let z = p.translation.z - (n.x * (x - p.translation.x) + n.y * (y - p.translation.y)) / n.z;
-                        Some((z, cam.project(&(camera_from_base * Point3::new(x, y, z)))?.y))
+                        let z = p.translation.z
+                            - (n.x * (x - p.translation.x) + n.y * (y - p.translation.y)) / n.z;
+                        Some((
+                            z,
+                            cam.project(&(camera_from_base * Point3::new(x, y, z)))?.y,
+                        ))
                     };
                     let (z_lo, v_lo) = crossing(&lo.result.name)?;
                     let (z_up, v_up) = crossing(&up.result.name)?;
@@ -241,7 +317,12 @@ fn proportion_factors(
                 });
             }
         }
-        out.push(ProportionFactor { lower: lo.result.name.clone(), upper: up.result.name.clone(), height_difference_m: dh, samples });
+        out.push(ProportionFactor {
+            lower: lo.result.name.clone(),
+            upper: up.result.name.clone(),
+            height_difference_m: dh,
+            samples,
+        });
     }
     Ok(out)
 }
@@ -250,7 +331,11 @@ fn proportion_factors(
 /// through the camera's mounting when the extrinsic is known).
 pub fn calibrated_rig(rig: &Rig, report: &VBoardReport, camera_name: &str) -> Rig {
     let mut out = rig.clone();
-    let base_from_camera = rig.cameras.iter().find(|c| c.name == camera_name).map(|c| c.base_from_camera());
+    let base_from_camera = rig
+        .cameras
+        .iter()
+        .find(|c| c.name == camera_name)
+        .map(|c| c.base_from_camera());
     for l in &report.lidars {
         if let Some(spec) = out.lidars.iter_mut().find(|s| s.name == l.result.name) {
             let r = &l.result;
@@ -260,8 +345,15 @@ pub fn calibrated_rig(rig: &Rig, report: &VBoardReport, camera_name: &str) -> Ri
             spec.calibration = Some(LidarCalibration {
                 camera: camera_name.into(),
                 homography: r.homography,
-                homography_pixels: if r.ideal_pixels { "ideal".into() } else { "raw".into() },
-                camera_from_lidar: r.extrinsic.as_ref().map(|e| PoseRecord::from(&e.camera_from_lidar)),
+                homography_pixels: if r.ideal_pixels {
+                    "ideal".into()
+                } else {
+                    "raw".into()
+                },
+                camera_from_lidar: r
+                    .extrinsic
+                    .as_ref()
+                    .map(|e| PoseRecord::from(&e.camera_from_lidar)),
                 poses_used: r.poses_used,
                 heldout_rms_px: r.heldout_rms_px,
             });

@@ -17,7 +17,9 @@ use nalgebra::{DVector, Matrix3, Point2, Point3, Vector2};
 use rand::SeedableRng;
 use serde::Serialize;
 
-use crate::calib::extrinsic::{PoseRefinement, pose_from_homography, refine_plane_pose, refine_pose};
+use crate::calib::extrinsic::{
+    PoseRefinement, pose_from_homography, refine_plane_pose, refine_pose,
+};
 use crate::calib::homography::{self, HomographyError};
 use crate::calib::lm;
 use crate::camera::PinholeCamera;
@@ -43,7 +45,13 @@ pub struct VBoardCalibrationConfig {
 
 impl Default for VBoardCalibrationConfig {
     fn default() -> Self {
-        VBoardCalibrationConfig { min_poses: 4, ransac_threshold_px: 8.0, seed: 0, sigma_px: 0.5, max_pose_rms_px: 5.0 }
+        VBoardCalibrationConfig {
+            min_poses: 4,
+            ransac_threshold_px: 8.0,
+            seed: 0,
+            sigma_px: 0.5,
+            max_pose_rms_px: 5.0,
+        }
     }
 }
 
@@ -51,7 +59,11 @@ impl Default for VBoardCalibrationConfig {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CalibError {
     #[error("LiDAR `{lidar}`: only {actual} usable poses, at least {required} are needed")]
-    TooFewPoses { lidar: String, required: usize, actual: usize },
+    TooFewPoses {
+        lidar: String,
+        required: usize,
+        actual: usize,
+    },
     #[error(
         "LiDAR `{lidar}`: the board poses are nearly collinear in the scan plane (they spread {spread_cm:.1} cm across the line \
          they lie on): place the board at different distances and bearings"
@@ -136,7 +148,6 @@ struct JointFit {
     covariance: nalgebra::DMatrix<f64>,
     ts: Matrix3<f64>,
     td_inv: Matrix3<f64>,
-
 }
 
 impl JointFit {
@@ -145,12 +156,23 @@ impl JointFit {
     }
 }
 
-fn fit_joint(poses: &[&PoseCorrespondences], board: &VBoard, initial: &Matrix3<f64>, sigma_px: f64) -> JointFit {
+fn fit_joint(
+    poses: &[&PoseCorrespondences],
+    board: &VBoard,
+    initial: &Matrix3<f64>,
+    sigma_px: f64,
+) -> JointFit {
     let src: Vec<Point2<f64>> = poses.iter().flat_map(|p| p.scan).collect();
-    let dst: Vec<Point2<f64>> = poses.iter().flat_map(|p| p.measured_pixels(board)).collect();
+    let dst: Vec<Point2<f64>> = poses
+        .iter()
+        .flat_map(|p| p.measured_pixels(board))
+        .collect();
     let ts = conditioner(&src);
     let td = conditioner(&dst);
-    let (ts_inv, td_inv) = (ts.try_inverse().unwrap_or_default(), td.try_inverse().unwrap_or_default());
+    let (ts_inv, td_inv) = (
+        ts.try_inverse().unwrap_or_default(),
+        td.try_inverse().unwrap_or_default(),
+    );
     let mut x0: Vec<f64> = homography::to_params(&(td * initial * ts_inv)).to_vec();
     for p in poses {
         x0.extend_from_slice(&p.z_measured);
@@ -166,7 +188,8 @@ fn fit_joint(poses: &[&PoseCorrespondences], board: &VBoard, initial: &Matrix3<f
                 r.push(e.y / sigma_px);
             }
             for (w, zk) in [(0usize, z[0]), (1, z[2])] {
-                let predicted = (Vector2::new(board.width_at(zk), zk) - Vector2::new(0.0, z[1])).norm();
+                let predicted =
+                    (Vector2::new(board.width_at(zk), zk) - Vector2::new(0.0, z[1])).norm();
                 r.push((p.lengths[w] - predicted) / p.length_sigma[w]);
             }
         }
@@ -182,8 +205,16 @@ fn fit_joint(poses: &[&PoseCorrespondences], board: &VBoard, initial: &Matrix3<f
         .unwrap_or_else(|| nalgebra::DMatrix::from_element(8, 8, f64::INFINITY));
     let x = report.params.as_slice();
     let homography = homography::normalized(&(td_inv * homography::from_params(&x[..8]) * ts));
-    let heights = (0..poses.len()).map(|i| [x[8 + 3 * i], x[9 + 3 * i], x[10 + 3 * i]]).collect();
-    JointFit { homography, heights, covariance, ts, td_inv }
+    let heights = (0..poses.len())
+        .map(|i| [x[8 + 3 * i], x[9 + 3 * i], x[10 + 3 * i]])
+        .collect();
+    JointFit {
+        homography,
+        heights,
+        covariance,
+        ts,
+        td_inv,
+    }
 }
 
 /// The calibrated extrinsic of one LiDAR.
@@ -304,12 +335,15 @@ fn extrinsic_residuals(
     const SIGMA_APEX_M: f64 = 0.002;
     let mut r = Vec::new();
     for (p, camera_from_wing) in poses {
-        let wing_from_lidar = [camera_from_wing[0].inverse() * camera_from_lidar, camera_from_wing[1].inverse() * camera_from_lidar];
+        let wing_from_lidar = [
+            camera_from_wing[0].inverse() * camera_from_lidar,
+            camera_from_wing[1].inverse() * camera_from_lidar,
+        ];
         for w in 0..2 {
             let pts = &p.wing_points[w];
             let step = (pts.len() / 40).max(1);
             // Spread the weight of a wing over its points: each pose counts alike.
-            let weight = (40.0 / pts.len().min(40).max(1) as f64).sqrt().min(1.0);
+            let weight = (40.0 / pts.len().clamp(1, 40) as f64).sqrt().min(1.0);
             for q in pts.iter().step_by(step) {
                 let c = wing_from_lidar[w] * Point3::new(q.x, q.y, 0.0);
                 r.push(weight * c.z / SIGMA_PLANE_M);
@@ -323,8 +357,14 @@ fn extrinsic_residuals(
     DVector::from_vec(r)
 }
 
-fn refine_extrinsic(initial: &Pose3, poses: &[(&PoseCorrespondences, [Pose3; 2])], board: &VBoard) -> PoseRefinement {
-    refine_pose(initial, &|pose: &Pose3| extrinsic_residuals(pose, poses, board))
+fn refine_extrinsic(
+    initial: &Pose3,
+    poses: &[(&PoseCorrespondences, [Pose3; 2])],
+    board: &VBoard,
+) -> PoseRefinement {
+    refine_pose(initial, &|pose: &Pose3| {
+        extrinsic_residuals(pose, poses, board)
+    })
 }
 
 /// Calibrates one LiDAR from its pose observations.
@@ -335,32 +375,49 @@ pub fn calibrate_lidar(
     camera: Option<&PinholeCamera>,
     cfg: &VBoardCalibrationConfig,
 ) -> Result<LidarCalibrationResult, CalibError> {
-    let too_few = |actual| CalibError::TooFewPoses { lidar: name.into(), required: cfg.min_poses, actual };
+    let too_few = |actual| CalibError::TooFewPoses {
+        lidar: name.into(),
+        required: cfg.min_poses,
+        actual,
+    };
     if observations.len() < cfg.min_poses {
         return Err(too_few(observations.len()));
     }
-    let all: Vec<PoseCorrespondences> = observations.iter().map(|o| PoseCorrespondences::new(o, board)).collect();
+    let all: Vec<PoseCorrespondences> = observations
+        .iter()
+        .map(|o| PoseCorrespondences::new(o, board))
+        .collect();
 
     // Collinear poses leave the homography undetermined across the line they lie on.
     let apexes: Vec<Point2<f64>> = all.iter().map(|p| p.scan[1]).collect();
     let spread = minor_spread(&apexes);
     if spread < 0.05 {
-        return Err(CalibError::NearlyCollinear { lidar: name.into(), spread_cm: spread * 100.0 });
+        return Err(CalibError::NearlyCollinear {
+            lidar: name.into(),
+            spread_cm: spread * 100.0,
+        });
     }
 
     // RANSAC over all correspondences; a pose with any outlier is dropped.
     let src: Vec<Point2<f64>> = all.iter().flat_map(|p| p.scan).collect();
     let dst: Vec<Point2<f64>> = all.iter().flat_map(|p| p.measured_pixels(board)).collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
-    let ransac = homography::ransac(&src, &dst, cfg.ransac_threshold_px, 500, &mut rng)
-        .map_err(|source| CalibError::Homography { lidar: name.into(), source })?;
+    let ransac = homography::ransac(&src, &dst, cfg.ransac_threshold_px, 500, &mut rng).map_err(
+        |source| CalibError::Homography {
+            lidar: name.into(),
+            source,
+        },
+    )?;
     let mut rejected = Vec::new();
     let mut used: Vec<&PoseCorrespondences> = Vec::new();
     for (i, p) in all.iter().enumerate() {
         if ransac.inliers[3 * i..3 * i + 3].iter().all(|x| *x) {
             used.push(p);
         } else {
-            rejected.push(RejectedPose { pose: p.pose, reason: "a correspondence is a RANSAC outlier".into() });
+            rejected.push(RejectedPose {
+                pose: p.pose,
+                reason: "a correspondence is a RANSAC outlier".into(),
+            });
         }
     }
     if used.len() < cfg.min_poses {
@@ -369,14 +426,23 @@ pub fn calibrate_lidar(
     let mut fit = fit_joint(&used, board, &ransac.homography, cfg.sigma_px);
     // Drop poses the joint fit cannot explain, once.
     let pose_rms = |fit: &JointFit, i: usize, p: &PoseCorrespondences| {
-        rms((0..3).map(|k| (homography::apply(&fit.homography, &p.scan[k]) - board_pixel(p.image, board, k, fit.heights[i][k])).norm()))
+        rms((0..3).map(|k| {
+            (homography::apply(&fit.homography, &p.scan[k])
+                - board_pixel(p.image, board, k, fit.heights[i][k]))
+            .norm()
+        }))
     };
-    let bad: Vec<usize> = (0..used.len()).filter(|&i| pose_rms(&fit, i, used[i]) > cfg.max_pose_rms_px).collect();
+    let bad: Vec<usize> = (0..used.len())
+        .filter(|&i| pose_rms(&fit, i, used[i]) > cfg.max_pose_rms_px)
+        .collect();
     if !bad.is_empty() {
         for &i in bad.iter().rev() {
             rejected.push(RejectedPose {
                 pose: used[i].pose,
-                reason: format!("residual {:.1} px after the fit", pose_rms(&fit, i, used[i])),
+                reason: format!(
+                    "residual {:.1} px after the fit",
+                    pose_rms(&fit, i, used[i])
+                ),
             });
             used.remove(i);
         }
@@ -391,13 +457,23 @@ pub fn calibrate_lidar(
     // segment lengths alone), in raw pixels.
     let errors_of = |h: &Matrix3<f64>, p: &PoseCorrespondences| -> Vec<f64> {
         let measured = p.measured_pixels(board);
-        (0..3).map(|k| (to_raw(camera, &homography::apply(h, &p.scan[k])) - to_raw(camera, &measured[k])).norm()).collect()
+        (0..3)
+            .map(|k| {
+                (to_raw(camera, &homography::apply(h, &p.scan[k])) - to_raw(camera, &measured[k]))
+                    .norm()
+            })
+            .collect()
     };
     let train_rms = rms(used.iter().flat_map(|p| errors_of(&h, p)));
     let mut heldout_all = Vec::new();
     let mut heldout_per_pose = Vec::new();
     for i in 0..used.len() {
-        let others: Vec<&PoseCorrespondences> = used.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, p)| *p).collect();
+        let others: Vec<&PoseCorrespondences> = used
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, p)| *p)
+            .collect();
         let loo = fit_joint(&others, board, &h, cfg.sigma_px);
         let e = errors_of(&loo.homography, used[i]);
         heldout_per_pose.push(rms(e.iter().copied()));
@@ -415,7 +491,8 @@ pub fn calibrate_lidar(
                 for w in 0..2 {
                     let wing = &p.image.wings[w];
                     let init = pose_from_homography(&wing.homography, &k, &Point2::new(0.3, 0.4))?;
-                    let refined = refine_plane_pose(&k, &board.wing_corners(), &wing.corners, &init);
+                    let refined =
+                        refine_plane_pose(&k, &board.wing_corners(), &wing.corners, &init);
                     // Wing frame: x along the wing, y up the fold, z its normal.
                     poses[w] = refined.pose;
                 }
@@ -436,7 +513,12 @@ pub fn calibrate_lidar(
         let train = rms(with_wings.iter().flat_map(|(p, _)| project(&full.pose, p)));
         let mut held = Vec::new();
         for i in 0..with_wings.len() {
-            let others: Vec<_> = with_wings.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, x)| x.clone()).collect();
+            let others: Vec<_> = with_wings
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, x)| *x)
+                .collect();
             let loo = refine_extrinsic(&full.pose, &others, board);
             held.extend(project(&loo.pose, with_wings[i].0));
         }
@@ -475,7 +557,10 @@ pub fn calibrate_lidar(
         }
     }
     if used.len() < 10 {
-        warnings.push(format!("only {} poses: 10-20 well-spread poses give a low error", used.len()));
+        warnings.push(format!(
+            "only {} poses: 10-20 well-spread poses give a low error",
+            used.len()
+        ));
     }
     let hn = homography::normalized(&h);
     Ok(LidarCalibrationResult {
@@ -483,7 +568,17 @@ pub fn calibrate_lidar(
         poses_used: used.len(),
         poses: used.iter().map(|p| p.pose).collect(),
         correspondences: 3 * used.len(),
-        homography: [hn[(0, 0)], hn[(0, 1)], hn[(0, 2)], hn[(1, 0)], hn[(1, 1)], hn[(1, 2)], hn[(2, 0)], hn[(2, 1)], hn[(2, 2)]],
+        homography: [
+            hn[(0, 0)],
+            hn[(0, 1)],
+            hn[(0, 2)],
+            hn[(1, 0)],
+            hn[(1, 1)],
+            hn[(1, 2)],
+            hn[(2, 0)],
+            hn[(2, 1)],
+            hn[(2, 2)],
+        ],
         ideal_pixels: camera.is_some(),
         train_rms_px: train_rms,
         heldout_rms_px: heldout_rms,
@@ -493,14 +588,18 @@ pub fn calibrate_lidar(
         suggestion,
         rejected,
         homography_matrix: hn,
-        front_sign: (hn * nalgebra::Vector3::new(used[0].scan[1].x, used[0].scan[1].y, 1.0)).z.signum(),
+        front_sign: (hn * nalgebra::Vector3::new(used[0].scan[1].x, used[0].scan[1].y, 1.0))
+            .z
+            .signum(),
         camera: camera.copied(),
     })
 }
 
 /// Standard deviation of points across their principal direction.
 fn minor_spread(points: &[Point2<f64>]) -> f64 {
-    principal_axes(points).map(|(_, minor, _)| minor).unwrap_or(0.0)
+    principal_axes(points)
+        .map(|(_, minor, _)| minor)
+        .unwrap_or(0.0)
 }
 
 /// (major std, minor std, major direction) of a point set.
@@ -516,8 +615,16 @@ fn principal_axes(points: &[Point2<f64>]) -> Option<(f64, f64, Vector2<f64>)> {
         m += d * d.transpose() / n;
     }
     let e = m.symmetric_eigen();
-    let (imax, imin) = if e.eigenvalues[0] >= e.eigenvalues[1] { (0, 1) } else { (1, 0) };
-    Some((e.eigenvalues[imax].max(0.0).sqrt(), e.eigenvalues[imin].max(0.0).sqrt(), e.eigenvectors.column(imax).into_owned()))
+    let (imax, imin) = if e.eigenvalues[0] >= e.eigenvalues[1] {
+        (0, 1)
+    } else {
+        (1, 0)
+    };
+    Some((
+        e.eigenvalues[imax].max(0.0).sqrt(),
+        e.eigenvalues[imin].max(0.0).sqrt(),
+        e.eigenvectors.column(imax).into_owned(),
+    ))
 }
 
 fn spread_warnings(apexes: &[Point2<f64>]) -> Vec<String> {
@@ -534,20 +641,36 @@ fn spread_warnings(apexes: &[Point2<f64>]) -> Vec<String> {
         ));
     }
     let ranges: Vec<f64> = apexes.iter().map(|p| p.coords.norm()).collect();
-    let (rmin, rmax) = ranges.iter().fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
+    let (rmin, rmax) = ranges
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
     if rmax - rmin < 0.6 {
-        w.push(format!("all poses are {rmin:.1}-{rmax:.1} m away: add poses nearer and farther"));
+        w.push(format!(
+            "all poses are {rmin:.1}-{rmax:.1} m away: add poses nearer and farther"
+        ));
     }
     w
 }
 
 /// The candidate board position where the homography is least certain.
-fn suggest_pose(fit: &JointFit, camera: Option<&PinholeCamera>, apexes: &[Point2<f64>]) -> Option<PoseSuggestion> {
-    let x0: Vec<f64> = homography::to_params(&(fit.td_inv.try_inverse()? * fit.homography * fit.ts.try_inverse()?)).to_vec();
-    let (width, height) = camera.map(|c| (c.width as f64, c.height as f64)).unwrap_or((f64::MAX, f64::MAX));
+fn suggest_pose(
+    fit: &JointFit,
+    camera: Option<&PinholeCamera>,
+    apexes: &[Point2<f64>],
+) -> Option<PoseSuggestion> {
+    let x0: Vec<f64> = homography::to_params(
+        &(fit.td_inv.try_inverse()? * fit.homography * fit.ts.try_inverse()?),
+    )
+    .to_vec();
+    let (width, height) = camera
+        .map(|c| (c.width as f64, c.height as f64))
+        .unwrap_or((f64::MAX, f64::MAX));
     // Candidates where a board can stand: no nearer than the nearest pose (closer, the board
     // would not fit in the image), a little beyond the farthest, well inside the image.
-    let rmin = apexes.iter().map(|p| p.coords.norm()).fold(f64::MAX, f64::min);
+    let rmin = apexes
+        .iter()
+        .map(|p| p.coords.norm())
+        .fold(f64::MAX, f64::min);
     let rmax = apexes.iter().map(|p| p.coords.norm()).fold(0.0, f64::max) + 0.5;
     let mut candidates = Vec::new();
     let mut r = rmin;
@@ -579,7 +702,10 @@ fn suggest_pose(fit: &JointFit, camera: Option<&PinholeCamera>, apexes: &[Point2
         r += 0.25;
     }
     let median = crate::geometry::median(&candidates.iter().map(|c| c.1).collect::<Vec<_>>())?;
-    let (q, std) = candidates.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1))?;
+    let (q, std) = candidates
+        .iter()
+        .copied()
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
     Some(PoseSuggestion {
         x_m: q.x,
         y_m: q.y,
@@ -605,8 +731,12 @@ pub fn compare_with_truth(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let ranges: Vec<f64> = used_scan_points.iter().map(|p| p.coords.norm()).collect();
     let bearings: Vec<f64> = used_scan_points.iter().map(|p| p.y.atan2(p.x)).collect();
-    let (rmin, rmax) = ranges.iter().fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
-    let (bmin, bmax) = bearings.iter().fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
+    let (rmin, rmax) = ranges
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
+    let (bmin, bmax) = bearings
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), r| (a.min(*r), b.max(*r)));
     let mut h_err = Vec::new();
     let mut e_err = Vec::new();
     for _ in 0..2000 {
@@ -627,7 +757,10 @@ pub fn compare_with_truth(
     }
     let (rot, trans) = match (true_camera_from_lidar, &result.extrinsic) {
         (Some(t), Some(e)) => (
-            Some(rotation_error_deg(&e.camera_from_lidar.rotation, &t.rotation)),
+            Some(rotation_error_deg(
+                &e.camera_from_lidar.rotation,
+                &t.rotation,
+            )),
             Some((e.camera_from_lidar.translation.vector - t.translation.vector).norm() * 100.0),
         ),
         _ => (None, None),

@@ -27,7 +27,11 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        RenderOptions { samples_per_side: 4, noise_sigma: 2.0, gain: 1.0 }
+        RenderOptions {
+            samples_per_side: 4,
+            noise_sigma: 2.0,
+            gain: 1.0,
+        }
     }
 }
 
@@ -106,7 +110,12 @@ pub fn render(
                     }
                     let scale = options.gain * 255.0 / (n * n) as f64;
                     acc.map(|c| {
-                        let value = c * scale + if options.noise_sigma > 0.0 { noise.sample(&mut rng) } else { 0.0 };
+                        let value = c * scale
+                            + if options.noise_sigma > 0.0 {
+                                noise.sample(&mut rng)
+                            } else {
+                                0.0
+                            };
                         value.round().clamp(0.0, 255.0) as u8
                     })
                 })

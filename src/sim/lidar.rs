@@ -44,10 +44,15 @@ pub fn simulate_scan(
             let cos_incidence = hit.normal.dot(&dir).abs();
             let dropout = spec.dropout + 0.3 * (1.0 - reflectivity).max(0.0);
             let r = hit.distance + noise.sigma_m(hit.distance) * std_normal.sample(rng);
-            if cos_incidence > cos_max && rng.random::<f64>() >= dropout && r >= spec.range_min_m && r <= spec.range_max_m
+            if cos_incidence > cos_max
+                && rng.random::<f64>() >= dropout
+                && r >= spec.range_min_m
+                && r <= spec.range_max_m
             {
                 range = r as f32;
-                quality = (47.0 * reflectivity * cos_incidence.sqrt()).round().clamp(1.0, 63.0) as f32;
+                quality = (47.0 * reflectivity * cos_incidence.sqrt())
+                    .round()
+                    .clamp(1.0, 63.0) as f32;
             }
         }
         ranges.push(range);

@@ -23,11 +23,23 @@ pub struct Material {
 
 impl Material {
     pub fn plain(rgb: [f64; 3], reflectivity: f64) -> Self {
-        Material { albedo: rgb, reflectivity, checker_m: None, checker_contrast: 0.0 }
+        Material {
+            albedo: rgb,
+            reflectivity,
+            checker_m: None,
+            checker_contrast: 0.0,
+        }
     }
 
     pub fn from_rgb8(rgb: [u8; 3], reflectivity: f64) -> Self {
-        Self::plain([rgb[0] as f64 / 255.0, rgb[1] as f64 / 255.0, rgb[2] as f64 / 255.0], reflectivity)
+        Self::plain(
+            [
+                rgb[0] as f64 / 255.0,
+                rgb[1] as f64 / 255.0,
+                rgb[2] as f64 / 255.0,
+            ],
+            reflectivity,
+        )
     }
 
     /// Albedo at a surface point (tiles use the point's world x and y, then z).
@@ -35,8 +47,14 @@ impl Material {
         match self.checker_m {
             None => self.albedo,
             Some(cell) => {
-                let idx = (p.x / cell).floor() as i64 + (p.y / cell).floor() as i64 + (p.z / cell).floor() as i64;
-                let f = if idx.rem_euclid(2) == 0 { 1.0 + self.checker_contrast } else { 1.0 - self.checker_contrast };
+                let idx = (p.x / cell).floor() as i64
+                    + (p.y / cell).floor() as i64
+                    + (p.z / cell).floor() as i64;
+                let f = if idx.rem_euclid(2) == 0 {
+                    1.0 + self.checker_contrast
+                } else {
+                    1.0 - self.checker_contrast
+                };
                 self.albedo.map(|c| (c * f).min(1.0))
             }
         }
@@ -59,7 +77,12 @@ impl Polygon {
         let n = (vertices[1] - vertices[0]).cross(&(vertices[2] - vertices[0]));
         let normal = Unit::new_normalize(n);
         let offset = normal.dot(&vertices[0].coords);
-        Polygon { vertices, normal, offset, material }
+        Polygon {
+            vertices,
+            normal,
+            offset,
+            material,
+        }
     }
 
     /// Ray parameter of the hit, if the ray `origin + t dir` (t > 1e-9) crosses the polygon.
@@ -130,19 +153,40 @@ impl Scene {
 
     /// Adds an axis-aligned box (its faces but the bottom) of size `size` whose bottom centre
     /// is at `centre` on the floor, turned by `yaw_rad` about z.
-    pub fn add_box(&mut self, centre: Point3<f64>, size: Vector3<f64>, yaw_rad: f64, material: usize) {
+    pub fn add_box(
+        &mut self,
+        centre: Point3<f64>,
+        size: Vector3<f64>,
+        yaw_rad: f64,
+        material: usize,
+    ) {
         let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw_rad);
         let h = size / 2.0;
-        let corner = |sx: f64, sy: f64, sz: f64| centre + r * Vector3::new(sx * h.x, sy * h.y, (sz + 1.0) * h.z);
+        let corner = |sx: f64, sy: f64, sz: f64| {
+            centre + r * Vector3::new(sx * h.x, sy * h.y, (sz + 1.0) * h.z)
+        };
         let faces = [
             [(1., -1., -1.), (1., 1., -1.), (1., 1., 1.), (1., -1., 1.)],
-            [(-1., -1., -1.), (-1., -1., 1.), (-1., 1., 1.), (-1., 1., -1.)],
+            [
+                (-1., -1., -1.),
+                (-1., -1., 1.),
+                (-1., 1., 1.),
+                (-1., 1., -1.),
+            ],
             [(-1., 1., -1.), (-1., 1., 1.), (1., 1., 1.), (1., 1., -1.)],
-            [(-1., -1., -1.), (1., -1., -1.), (1., -1., 1.), (-1., -1., 1.)],
+            [
+                (-1., -1., -1.),
+                (1., -1., -1.),
+                (1., -1., 1.),
+                (-1., -1., 1.),
+            ],
             [(-1., -1., 1.), (1., -1., 1.), (1., 1., 1.), (-1., 1., 1.)],
         ];
         for f in faces {
-            self.add_polygon(f.iter().map(|&(x, y, z)| corner(x, y, z)).collect(), material);
+            self.add_polygon(
+                f.iter().map(|&(x, y, z)| corner(x, y, z)).collect(),
+                material,
+            );
         }
     }
 
@@ -163,12 +207,60 @@ impl Scene {
         let carton = s.add_material(Material::plain([0.6, 0.5, 0.35], 0.7));
         let (x0, x1, y0, y1, top) = (-3.0, 5.5, -4.0, 4.0, 2.6);
         let p = Point3::new;
-        s.add_polygon(vec![p(x0, y0, 0.0), p(x1, y0, 0.0), p(x1, y1, 0.0), p(x0, y1, 0.0)], floor);
-        s.add_polygon(vec![p(x0, y0, top), p(x0, y1, top), p(x1, y1, top), p(x1, y0, top)], ceiling);
-        s.add_polygon(vec![p(x1, y0, 0.0), p(x1, y0, top), p(x1, y1, top), p(x1, y1, 0.0)], wall);
-        s.add_polygon(vec![p(x0, y0, 0.0), p(x0, y1, 0.0), p(x0, y1, top), p(x0, y0, top)], wall);
-        s.add_polygon(vec![p(x0, y1, 0.0), p(x1, y1, 0.0), p(x1, y1, top), p(x0, y1, top)], wall2);
-        s.add_polygon(vec![p(x0, y0, 0.0), p(x0, y0, top), p(x1, y0, top), p(x1, y0, 0.0)], wall2);
+        s.add_polygon(
+            vec![
+                p(x0, y0, 0.0),
+                p(x1, y0, 0.0),
+                p(x1, y1, 0.0),
+                p(x0, y1, 0.0),
+            ],
+            floor,
+        );
+        s.add_polygon(
+            vec![
+                p(x0, y0, top),
+                p(x0, y1, top),
+                p(x1, y1, top),
+                p(x1, y0, top),
+            ],
+            ceiling,
+        );
+        s.add_polygon(
+            vec![
+                p(x1, y0, 0.0),
+                p(x1, y0, top),
+                p(x1, y1, top),
+                p(x1, y1, 0.0),
+            ],
+            wall,
+        );
+        s.add_polygon(
+            vec![
+                p(x0, y0, 0.0),
+                p(x0, y1, 0.0),
+                p(x0, y1, top),
+                p(x0, y0, top),
+            ],
+            wall,
+        );
+        s.add_polygon(
+            vec![
+                p(x0, y1, 0.0),
+                p(x1, y1, 0.0),
+                p(x1, y1, top),
+                p(x0, y1, top),
+            ],
+            wall2,
+        );
+        s.add_polygon(
+            vec![
+                p(x0, y0, 0.0),
+                p(x0, y0, top),
+                p(x1, y0, top),
+                p(x1, y0, 0.0),
+            ],
+            wall2,
+        );
         s.add_box(p(-1.5, 3.6, 0.0), Vector3::new(1.0, 0.5, 0.9), 0.0, cabinet);
         s.add_box(p(0.8, -3.2, 0.0), Vector3::new(0.5, 0.4, 0.35), 0.3, carton);
         s
@@ -178,7 +270,11 @@ impl Scene {
     pub fn add_vboard(&mut self, board: &VBoard, world_from_board: &Pose3) {
         for wing in Wing::BOTH {
             let m = self.add_material(Material::from_rgb8(board.wing_rgb(wing), 0.8));
-            let corners = board.wing_corners().iter().map(|c| world_from_board * board.board_point(wing, c)).collect();
+            let corners = board
+                .wing_corners()
+                .iter()
+                .map(|c| world_from_board * board.board_point(wing, c))
+                .collect();
             self.add_polygon(corners, m);
         }
     }
@@ -195,7 +291,12 @@ impl Scene {
         }
         best.map(|(t, i)| {
             let poly = &self.polygons[i];
-            Hit { distance: t, point: origin + dir * t, normal: poly.normal, material: poly.material }
+            Hit {
+                distance: t,
+                point: origin + dir * t,
+                normal: poly.normal,
+                material: poly.material,
+            }
         })
     }
 
@@ -220,9 +321,13 @@ mod tests {
     #[test]
     fn cast_hits_the_nearest_polygon() {
         let s = Scene::room();
-        let hit = s.cast(&Point3::new(0.0, 0.0, 0.5), &Vector3::new(1.0, 0.0, 0.0)).unwrap();
+        let hit = s
+            .cast(&Point3::new(0.0, 0.0, 0.5), &Vector3::new(1.0, 0.0, 0.0))
+            .unwrap();
         assert!((hit.distance - 5.5).abs() < 1e-9, "front wall at x = 5.5");
-        let down = s.cast(&Point3::new(0.3, 0.2, 0.5), &Vector3::new(0.0, 0.0, -1.0)).unwrap();
+        let down = s
+            .cast(&Point3::new(0.3, 0.2, 0.5), &Vector3::new(0.0, 0.0, -1.0))
+            .unwrap();
         assert!((down.point.z).abs() < 1e-12 && (down.distance - 0.5).abs() < 1e-12);
     }
 
@@ -231,14 +336,21 @@ mod tests {
         let board = crate::rig::default_rig().vboard.unwrap();
         let mut s = Scene::room();
         // Board 2 m ahead, fold towards the origin.
-        let pose = Pose3::new(Vector3::new(2.0, 0.0, 0.0), Vector3::new(0.0, 0.0, std::f64::consts::PI));
+        let pose = Pose3::new(
+            Vector3::new(2.0, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, std::f64::consts::PI),
+        );
         s.add_vboard(&board, &pose);
         // Straight ahead at 0.3 m height: the fold, 2 m away.
         let hit = s.cast(&Point3::new(0.0, 0.0, 0.3), &Vector3::x()).unwrap();
         assert!((hit.distance - 2.0).abs() < 1e-9);
         assert!(hit.material >= s.materials.len() - 2);
         // The left wing at z = 0.3 ends at s = w(0.3) along its direction.
-        let end = pose * board.board_point(Wing::Left, &nalgebra::Point2::new(board.width_at(0.3) - 1e-4, 0.3));
+        let end = pose
+            * board.board_point(
+                Wing::Left,
+                &nalgebra::Point2::new(board.width_at(0.3) - 1e-4, 0.3),
+            );
         assert!(end.y > 0.0, "the left wing is on the robot's left");
         let dir = end - Point3::new(0.0, 0.0, 0.3);
         let hit = s.cast(&Point3::new(0.0, 0.0, 0.3), &dir).unwrap();

@@ -20,7 +20,17 @@ use crate::sim::scene::Scene;
 use crate::vboard::{VBoard, Wing};
 
 /// Which range noise the simulated LiDARs have.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum NoiseLevel {
     /// What real units typically show (design.md section 8).
@@ -76,7 +86,9 @@ pub enum SimError {
     NoBoard,
     #[error("the rig has no [[lidar2d]]")]
     NoLidar,
-    #[error("could not place the board so that the camera sees all of it in pose {pose}: move the camera or shrink the board")]
+    #[error(
+        "could not place the board so that the camera sees all of it in pose {pose}: move the camera or shrink the board"
+    )]
     CannotPlace { pose: usize },
 }
 
@@ -91,7 +103,11 @@ pub struct SimulatedSession {
 
 fn small_rotation(rng: &mut impl Rng, roll_pitch_deg: f64, yaw_deg: f64) -> UnitQuaternion<f64> {
     let mut u = |m: f64| rng.random_range(-m..=m).to_radians();
-    UnitQuaternion::from_scaled_axis(Vector3::new(u(roll_pitch_deg), u(roll_pitch_deg), u(yaw_deg)))
+    UnitQuaternion::from_scaled_axis(Vector3::new(
+        u(roll_pitch_deg),
+        u(roll_pitch_deg),
+        u(yaw_deg),
+    ))
 }
 
 fn perturbed(nominal: &Pose3, rng: &mut impl Rng, rot_deg: (f64, f64), trans_m: f64) -> Pose3 {
@@ -101,23 +117,39 @@ fn perturbed(nominal: &Pose3, rng: &mut impl Rng, rot_deg: (f64, f64), trans_m: 
         rng.random_range(-trans_m..=trans_m),
         rng.random_range(-trans_m..=trans_m),
     );
-    Pose3::from_parts((nominal.translation.vector + dt).into(), dq * nominal.rotation)
+    Pose3::from_parts(
+        (nominal.translation.vector + dt).into(),
+        dq * nominal.rotation,
+    )
 }
 
 /// Whether the whole board is in the image, `margin_px` from the border.
-fn board_visible(board: &VBoard, cam: &PinholeCamera, camera_from_board: &Pose3, margin_px: f64) -> bool {
+fn board_visible(
+    board: &VBoard,
+    cam: &PinholeCamera,
+    camera_from_board: &Pose3,
+    margin_px: f64,
+) -> bool {
     Wing::BOTH.iter().all(|&w| {
         board.wing_corners().iter().all(|c| {
             let p = camera_from_board * board.board_point(w, c);
-            p.z > 0.3 && cam.project(&p).is_some_and(|uv| cam.contains(&uv, margin_px))
+            p.z > 0.3
+                && cam
+                    .project(&p)
+                    .is_some_and(|uv| cam.contains(&uv, margin_px))
         })
     })
 }
 
 /// Simulates a session for `rig` (its first camera, all its LiDARs, its V-board).
-pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Result<SimulatedSession, SimError> {
+pub fn simulate_vboard_session(
+    rig: &Rig,
+    config: &VBoardSessionConfig,
+) -> Result<SimulatedSession, SimError> {
     let cam_spec = rig.cameras.first().ok_or(SimError::NoCamera)?;
-    let cam = cam_spec.model().ok_or_else(|| SimError::NoIntrinsics(cam_spec.name.clone()))?;
+    let cam = cam_spec
+        .model()
+        .ok_or_else(|| SimError::NoIntrinsics(cam_spec.name.clone()))?;
     let nominal_board = rig.vboard.clone().ok_or(SimError::NoBoard)?;
     if rig.lidars.is_empty() {
         return Err(SimError::NoLidar);
@@ -125,13 +157,22 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
 
     // The robot as built.
-    let (cam_rot, lidar_rot, trans) =
-        if config.perturb_mounting { ((1.0, 1.0), (0.6, 1.5), 0.01) } else { ((0.0, 0.0), (0.0, 0.0), 0.0) };
+    let (cam_rot, lidar_rot, trans) = if config.perturb_mounting {
+        ((1.0, 1.0), (0.6, 1.5), 0.01)
+    } else {
+        ((0.0, 0.0), (0.0, 0.0), 0.0)
+    };
     let base_from_camera = perturbed(&cam_spec.base_from_camera(), &mut rng, cam_rot, trans);
     let lidars: Vec<(String, LidarModel, Pose3)> = rig
         .lidars
         .iter()
-        .map(|l| (l.name.clone(), config.lidar_model.unwrap_or(l.model), perturbed(&l.base_from_lidar(), &mut rng, lidar_rot, trans)))
+        .map(|l| {
+            (
+                l.name.clone(),
+                config.lidar_model.unwrap_or(l.model),
+                perturbed(&l.base_from_lidar(), &mut rng, lidar_rot, trans),
+            )
+        })
         .collect();
     let mut board = nominal_board.clone();
     if config.perturb_mounting {
@@ -144,7 +185,10 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
     let mut bearing_bins: Vec<usize> = (0..n).collect();
     range_bins.shuffle(&mut rng);
     bearing_bins.shuffle(&mut rng);
-    let camera_ground = Point2::new(base_from_camera.translation.x, base_from_camera.translation.y);
+    let camera_ground = Point2::new(
+        base_from_camera.translation.x,
+        base_from_camera.translation.y,
+    );
     let camera_from_base = base_from_camera.inverse();
     let mut board_poses = Vec::with_capacity(n);
     for i in 0..n {
@@ -152,7 +196,10 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
         for attempt in 0..400 {
             // After many misses, leave the bins: visibility matters more than the spread.
             let (rf, bf) = if attempt < 200 {
-                ((range_bins[i] as f64 + rng.random::<f64>()) / n as f64, (bearing_bins[i] as f64 + rng.random::<f64>()) / n as f64)
+                (
+                    (range_bins[i] as f64 + rng.random::<f64>()) / n as f64,
+                    (bearing_bins[i] as f64 + rng.random::<f64>()) / n as f64,
+                )
             } else {
                 (rng.random::<f64>(), rng.random::<f64>())
             };
@@ -160,7 +207,8 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
             let bearing = (-24.0 + 48.0 * bf).to_radians();
             let at = camera_ground + range * nalgebra::Vector2::new(bearing.cos(), bearing.sin());
             // The fold faces the robot, turned by up to 20 degrees either way.
-            let yaw = bearing + std::f64::consts::PI + rng.random_range(-20.0f64..=20.0).to_radians();
+            let yaw =
+                bearing + std::f64::consts::PI + rng.random_range(-20.0f64..=20.0).to_radians();
             let base_from_board = Pose3::new(Vector3::new(at.x, at.y, 0.0), Vector3::z() * yaw);
             if board_visible(&board, &cam, &(camera_from_base * base_from_board), 12.0) {
                 placed = Some(base_from_board);
@@ -170,12 +218,18 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
         board_poses.push(placed.ok_or(SimError::CannotPlace { pose: i })?);
     }
 
-    let render_options = RenderOptions { noise_sigma: config.image_noise_sigma, ..RenderOptions::default() };
+    let render_options = RenderOptions {
+        noise_sigma: config.image_noise_sigma,
+        ..RenderOptions::default()
+    };
     let mut poses = Vec::with_capacity(n);
     for (index, base_from_board) in board_poses.iter().enumerate() {
         let mut scene = Scene::room();
         scene.add_vboard(&board, base_from_board);
-        let options = RenderOptions { gain: rng.random_range(0.85..=1.1), ..render_options };
+        let options = RenderOptions {
+            gain: rng.random_range(0.85..=1.1),
+            ..render_options
+        };
         let image = render(&scene, &cam, &base_from_camera, &options, &mut rng);
         let mut scans = BTreeMap::new();
         for (name, model, base_from_lidar) in &lidars {
@@ -185,11 +239,24 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
                 NoiseLevel::Datasheet => spec.datasheet_noise,
             };
             let list = (0..config.scans_per_pose)
-                .map(|k| simulate_scan(&scene, &spec, &noise, base_from_lidar, k as f64 / spec.scan_rate_hz, &mut rng))
+                .map(|k| {
+                    simulate_scan(
+                        &scene,
+                        &spec,
+                        &noise,
+                        base_from_lidar,
+                        k as f64 / spec.scan_rate_hz,
+                        &mut rng,
+                    )
+                })
                 .collect();
             scans.insert(name.clone(), list);
         }
-        poses.push(PoseData { index, image, scans });
+        poses.push(PoseData {
+            index,
+            image,
+            scans,
+        });
     }
 
     let truth = VBoardTruth {
@@ -210,10 +277,18 @@ pub fn simulate_vboard_session(rig: &Rig, config: &VBoardSessionConfig) -> Resul
         poses: board_poses
             .iter()
             .enumerate()
-            .map(|(index, p)| BoardPoseTruth { index, base_from_board: PoseRecord::from(p) })
+            .map(|(index, p)| BoardPoseTruth {
+                index,
+                base_from_board: PoseRecord::from(p),
+            })
             .collect(),
     };
-    Ok(SimulatedSession { camera: cam_spec.name.clone(), lidars: lidars.into_iter().map(|l| l.0).collect(), poses, truth })
+    Ok(SimulatedSession {
+        camera: cam_spec.name.clone(),
+        lidars: lidars.into_iter().map(|l| l.0).collect(),
+        poses,
+        truth,
+    })
 }
 
 /// The true pixel of a scan-plane point (LiDAR frame, metres) for the camera of `truth`.
@@ -224,10 +299,13 @@ pub fn true_pixel(truth: &VBoardTruth, lidar: &str, p: &Point2<f64>) -> Option<P
     cam.project(&(camera_from_lidar * Point3::new(p.x, p.y, 0.0)))
 }
 
+/// The apex, the `[left, right]` ends and the heights `[fold, left edge, right edge]`.
+pub type Crossings = (Point2<f64>, [Point2<f64>; 2], [f64; 3]);
+
 /// Where a LiDAR's scan plane truly crosses the board of pose `pose`: the fold (the apex) and
 /// each wing's slanted edge (`[left, right]` ends), in the LiDAR frame, plus the heights above
 /// the board's foot at which the plane crosses them (`[fold, left edge, right edge]`).
-pub fn true_crossings(truth: &VBoardTruth, lidar: &str, pose: usize) -> Option<(Point2<f64>, [Point2<f64>; 2], [f64; 3])> {
+pub fn true_crossings(truth: &VBoardTruth, lidar: &str, pose: usize) -> Option<Crossings> {
     let lt = truth.lidars.iter().find(|l| l.name == lidar)?;
     let base_from_lidar = lt.base_from_lidar.to_pose().ok()?;
     let base_from_board = truth.poses.get(pose)?.base_from_board.to_pose().ok()?;
@@ -248,7 +326,10 @@ pub fn true_crossings(truth: &VBoardTruth, lidar: &str, pose: usize) -> Option<(
     let mut ends = [Point2::origin(); 2];
     let mut z = [z_fold, 0.0, 0.0];
     for wing in Wing::BOTH {
-        let (e, ze) = cross(board.board_point(wing, &corners[1]), board.board_point(wing, &corners[2]))?;
+        let (e, ze) = cross(
+            board.board_point(wing, &corners[1]),
+            board.board_point(wing, &corners[2]),
+        )?;
         ends[wing.index()] = e;
         z[1 + wing.index()] = ze;
     }

@@ -36,7 +36,11 @@ pub struct ImageDetectorConfig {
 
 impl Default for ImageDetectorConfig {
     fn default() -> Self {
-        ImageDetectorConfig { max_chroma_distance: 0.09, min_area_px: 150, max_fold_mismatch_px: 4.0 }
+        ImageDetectorConfig {
+            max_chroma_distance: 0.09,
+            min_area_px: 150,
+            max_fold_mismatch_px: 4.0,
+        }
     }
 }
 
@@ -76,7 +80,11 @@ pub struct ImageBoardDetection {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ImageDetectionFailure {
     #[error("no {wing:?} wing region of the board's colour ({area} pixels, need {needed})")]
-    WingNotFound { wing: Wing, area: usize, needed: usize },
+    WingNotFound {
+        wing: Wing,
+        area: usize,
+        needed: usize,
+    },
     #[error("the {wing:?} wing region is not a quadrilateral")]
     NotAQuadrilateral { wing: Wing },
     #[error("the wings do not share a fold (corners {mismatch_px:.1} px apart)")]
@@ -99,7 +107,12 @@ fn chroma_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 }
 
 /// The pixels of the largest region of a wing's colour.
-fn wing_region(img: &RgbImage, board: &VBoard, wing: Wing, cfg: &ImageDetectorConfig) -> Vec<Point<i32>> {
+fn wing_region(
+    img: &RgbImage,
+    board: &VBoard,
+    wing: Wing,
+    cfg: &ImageDetectorConfig,
+) -> Vec<Point<i32>> {
     let target = chroma(board.wing_rgb(wing)).unwrap_or([1.0 / 3.0; 3]);
     let other = chroma(board.wing_rgb(match wing {
         Wing::Left => Wing::Right,
@@ -125,7 +138,9 @@ fn wing_region(img: &RgbImage, board: &VBoard, wing: Wing, cfg: &ImageDetectorCo
             counts[l] += 1;
         }
     }
-    let Some((best, _)) = counts.iter().enumerate().skip(1).max_by_key(|(_, c)| **c) else { return Vec::new() };
+    let Some((best, _)) = counts.iter().enumerate().skip(1).max_by_key(|(_, c)| **c) else {
+        return Vec::new();
+    };
     labels
         .enumerate_pixels()
         .filter(|(_, _, l)| l.0[0] as usize == best)
@@ -135,7 +150,10 @@ fn wing_region(img: &RgbImage, board: &VBoard, wing: Wing, cfg: &ImageDetectorCo
 
 fn polygon_area(p: &[Point2<f64>]) -> f64 {
     let n = p.len();
-    0.5 * (0..n).map(|i| p[i].x * p[(i + 1) % n].y - p[(i + 1) % n].x * p[i].y).sum::<f64>().abs()
+    0.5 * (0..n)
+        .map(|i| p[i].x * p[(i + 1) % n].y - p[(i + 1) % n].x * p[i].y)
+        .sum::<f64>()
+        .abs()
 }
 
 /// Reduces a convex polygon to four vertices: greedily drop the vertex that loses least area,
@@ -150,7 +168,11 @@ fn reduce_to_quad(hull: Vec<Point2<f64>>) -> Option<[Point2<f64>; 4]> {
     while idx.len() > 4 {
         let m = idx.len();
         let loss = |i: usize| {
-            let (a, b, c) = (hull[idx[(i + m - 1) % m]], hull[idx[i]], hull[idx[(i + 1) % m]]);
+            let (a, b, c) = (
+                hull[idx[(i + m - 1) % m]],
+                hull[idx[i]],
+                hull[idx[(i + 1) % m]],
+            );
             0.5 * ((b - a).perp(&(c - a))).abs()
         };
         let worst = (0..m).min_by(|&i, &j| loss(i).total_cmp(&loss(j)))?;
@@ -193,18 +215,30 @@ fn distance_to_segment(p: &Point2<f64>, a: &Point2<f64>, b: &Point2<f64>) -> f64
 /// Orders a quad's corners as [fold bottom, outer bottom, outer top, fold top], the fold being
 /// the edge nearest the other wing's quad.
 fn label_corners(quad: &[Point2<f64>; 4], other: &[Point2<f64>; 4]) -> [Point2<f64>; 4] {
-    let dist_to_other = |p: &Point2<f64>| (0..4).map(|i| distance_to_segment(p, &other[i], &other[(i + 1) % 4])).fold(f64::MAX, f64::min);
+    let dist_to_other = |p: &Point2<f64>| {
+        (0..4)
+            .map(|i| distance_to_segment(p, &other[i], &other[(i + 1) % 4]))
+            .fold(f64::MAX, f64::min)
+    };
     let fold = (0..4)
         .min_by(|&i, &j| {
             let mi = nalgebra::center(&quad[i], &quad[(i + 1) % 4]);
             let mj = nalgebra::center(&quad[j], &quad[(j + 1) % 4]);
             (dist_to_other(&mi) + dist_to_other(&quad[i]) + dist_to_other(&quad[(i + 1) % 4]))
-                .total_cmp(&(dist_to_other(&mj) + dist_to_other(&quad[j]) + dist_to_other(&quad[(j + 1) % 4])))
+                .total_cmp(
+                    &(dist_to_other(&mj)
+                        + dist_to_other(&quad[j])
+                        + dist_to_other(&quad[(j + 1) % 4])),
+                )
         })
         .unwrap_or(0);
     let (a, b) = (fold, (fold + 1) % 4);
     // Fold top has the smaller v; walk from fold top away from fold bottom.
-    let (top, bottom) = if quad[a].y < quad[b].y { (a, b) } else { (b, a) };
+    let (top, bottom) = if quad[a].y < quad[b].y {
+        (a, b)
+    } else {
+        (b, a)
+    };
     let step = if (top + 1) % 4 == bottom { 3 } else { 1 };
     let outer_top = (top + step) % 4;
     let outer_bottom = (outer_top + step) % 4;
@@ -250,7 +284,11 @@ fn edge_samples(
     let len = dir.norm();
     let unit = dir / len.max(1e-9);
     let normal = Vector2::new(-unit.y, unit.x);
-    let inward = if normal.dot(&(inside - a)) > 0.0 { normal } else { -normal };
+    let inward = if normal.dot(&(inside - a)) > 0.0 {
+        normal
+    } else {
+        -normal
+    };
     // The linear score that best separates the two sides near this edge.
     let along = |t: f64, off: f64| a + unit * t + inward * off;
     let ts: Vec<f64> = (1..10).map(|i| len * i as f64 / 10.0).collect();
@@ -268,11 +306,19 @@ fn edge_samples(
     let vertical = unit.y.abs() > unit.x.abs();
     let mut out = Vec::new();
     // Rows (for steep edges) or columns (for flat ones) crossed by the edge.
-    let (s0, s1) = if vertical { (a.y.min(b.y), a.y.max(b.y)) } else { (a.x.min(b.x), a.x.max(b.x)) };
+    let (s0, s1) = if vertical {
+        (a.y.min(b.y), a.y.max(b.y))
+    } else {
+        (a.x.min(b.x), a.x.max(b.x))
+    };
     let first = s0.ceil() as i64;
     let last = s1.floor() as i64;
     for s in first..=last {
-        let t_chord = if vertical { (s as f64 - a.y) / dir.y } else { (s as f64 - a.x) / dir.x };
+        let t_chord = if vertical {
+            (s as f64 - a.y) / dir.y
+        } else {
+            (s as f64 - a.x) / dir.x
+        };
         let at = a + dir * t_chord;
         let t_len = t_chord * len;
         if t_len < margins.0 || t_len > len - margins.1 {
@@ -282,11 +328,28 @@ fn edge_samples(
         let centre = if vertical { p.x } else { p.y };
         let i0 = (centre - half_window as f64).round() as i64;
         let i1 = (centre + half_window as f64).round() as i64;
-        let sample = |i: i64| if vertical { score_at(img, &d, i, s) } else { score_at(img, &d, s, i) };
+        let sample = |i: i64| {
+            if vertical {
+                score_at(img, &d, i, s)
+            } else {
+                score_at(img, &d, s, i)
+            }
+        };
         // Which way the inside lies along this row/column.
-        let inside_positive = if vertical { inward.x > 0.0 } else { inward.y > 0.0 };
-        let (lo1, lo2, hi1, hi2) = (sample(i0 - 1), sample(i0 - 2), sample(i1 + 1), sample(i1 + 2));
-        let (Some(lo1), Some(lo2), Some(hi1), Some(hi2)) = (lo1, lo2, hi1, hi2) else { continue };
+        let inside_positive = if vertical {
+            inward.x > 0.0
+        } else {
+            inward.y > 0.0
+        };
+        let (lo1, lo2, hi1, hi2) = (
+            sample(i0 - 1),
+            sample(i0 - 2),
+            sample(i1 + 1),
+            sample(i1 + 2),
+        );
+        let (Some(lo1), Some(lo2), Some(hi1), Some(hi2)) = (lo1, lo2, hi1, hi2) else {
+            continue;
+        };
         let (lo, hi) = (0.5 * (lo1 + lo2), 0.5 * (hi1 + hi2));
         let (level_in, level_out) = if inside_positive { (hi, lo) } else { (lo, hi) };
         if (level_in - level_out) < 0.5 * contrast.norm() {
@@ -303,8 +366,16 @@ fn edge_samples(
         if !ok {
             continue;
         }
-        let edge = if inside_positive { i1 as f64 + 0.5 - coverage } else { i0 as f64 - 0.5 + coverage };
-        out.push(if vertical { Point2::new(edge, s as f64) } else { Point2::new(s as f64, edge) });
+        let edge = if inside_positive {
+            i1 as f64 + 0.5 - coverage
+        } else {
+            i0 as f64 - 0.5 + coverage
+        };
+        out.push(if vertical {
+            Point2::new(edge, s as f64)
+        } else {
+            Point2::new(s as f64, edge)
+        });
     }
     out
 }
@@ -315,7 +386,11 @@ fn robust_line(points: &[Point2<f64>]) -> Option<(Line2, f64, usize)> {
     let mut kept: Vec<Point2<f64>> = points.to_vec();
     for _ in 0..3 {
         let thr = (3.0 * rms).max(0.15);
-        kept = points.iter().copied().filter(|p| line.signed_distance(p).abs() <= thr).collect();
+        kept = points
+            .iter()
+            .copied()
+            .filter(|p| line.signed_distance(p).abs() <= thr)
+            .collect();
         let (l, r) = Line2::fit(&kept)?;
         line = l;
         rms = r;
@@ -329,13 +404,39 @@ pub fn homography_from_4(src: &[Point2<f64>; 4], dst: &[Point2<f64>; 4]) -> Opti
     let mut rhs = nalgebra::SVector::<f64, 8>::zeros();
     for i in 0..4 {
         let (x, y, u, v) = (src[i].x, src[i].y, dst[i].x, dst[i].y);
-        a.set_row(2 * i, &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]));
-        a.set_row(2 * i + 1, &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]));
+        a.set_row(
+            2 * i,
+            &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[
+                x,
+                y,
+                1.0,
+                0.0,
+                0.0,
+                0.0,
+                -u * x,
+                -u * y,
+            ]),
+        );
+        a.set_row(
+            2 * i + 1,
+            &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[
+                0.0,
+                0.0,
+                0.0,
+                x,
+                y,
+                1.0,
+                -v * x,
+                -v * y,
+            ]),
+        );
         rhs[2 * i] = u;
         rhs[2 * i + 1] = v;
     }
     let h = a.lu().solve(&rhs)?;
-    Some(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0))
+    Some(Matrix3::new(
+        h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0,
+    ))
 }
 
 /// Applies a homography to a point.
@@ -354,7 +455,9 @@ fn detect_wing(
 ) -> Result<WingInImage, ImageDetectionFailure> {
     let to_ideal = |p: &Point2<f64>| camera.and_then(|c| c.ideal_from_pixel(p)).unwrap_or(*p);
     let to_raw = |p: &Point2<f64>| camera.map(|c| c.pixel_from_ideal(p)).unwrap_or(*p);
-    let centroid = Point2::from((coarse[0].coords + coarse[1].coords + coarse[2].coords + coarse[3].coords) / 4.0);
+    let centroid = Point2::from(
+        (coarse[0].coords + coarse[1].coords + coarse[2].coords + coarse[3].coords) / 4.0,
+    );
     let mut lines: Vec<Line2> = Vec::with_capacity(4);
     let mut rms = [0.0; 4];
     let mut counts = [0usize; 4];
@@ -363,27 +466,49 @@ fn detect_wing(
         let (prev, next) = (coarse[(e + 3) % 4], coarse[(e + 2) % 4]);
         // Keep clear of the neighbouring edges: a window of half-width w across this edge
         // meets an edge at angle theta within (w + 1) / tan(theta) of the corner.
-        let margin = |corner: &Point2<f64>, towards: &Point2<f64>, neighbour: &Point2<f64>, w: f64| {
-            let u = (towards - corner).normalize();
-            let v = (neighbour - corner).normalize();
-            let tan = (u.perp(&v).abs() / u.dot(&v).abs().max(1e-6)).max(0.15);
-            (w + 1.0) / tan + 1.5
-        };
+        let margin =
+            |corner: &Point2<f64>, towards: &Point2<f64>, neighbour: &Point2<f64>, w: f64| {
+                let u = (towards - corner).normalize();
+                let v = (neighbour - corner).normalize();
+                let tan = (u.perp(&v).abs() / u.dot(&v).abs().max(1e-6)).max(0.15);
+                (w + 1.0) / tan + 1.5
+            };
         // Pass 1 along the coarse chord with a wide window, pass 2 around the fitted line.
         let chord = |p: &Point2<f64>| *p;
         // Short edges (the foot of a wing) get narrower windows, so that more of them is usable.
-        let (w1, w2) = if (b - a).norm() < 40.0 { (3, 2) } else { (5, 3) };
-        let m1 = (margin(&a, &b, &prev, w1 as f64), margin(&b, &a, &next, w1 as f64));
+        let (w1, w2) = if (b - a).norm() < 40.0 {
+            (3, 2)
+        } else {
+            (5, 3)
+        };
+        let m1 = (
+            margin(&a, &b, &prev, w1 as f64),
+            margin(&b, &a, &next, w1 as f64),
+        );
         let first = edge_samples(img, &a, &b, &centroid, w1, m1, &chord);
         let ideal: Vec<Point2<f64>> = first.iter().map(to_ideal).collect();
-        let fitted = if ideal.len() >= 3 { robust_line(&ideal) } else { None };
+        let fitted = if ideal.len() >= 3 {
+            robust_line(&ideal)
+        } else {
+            None
+        };
         let line = match fitted {
             Some((line, _, _)) => {
                 let predict = |p: &Point2<f64>| to_raw(&line.project(&to_ideal(p)));
-                let m2 = (margin(&a, &b, &prev, w2 as f64), margin(&b, &a, &next, w2 as f64));
+                let m2 = (
+                    margin(&a, &b, &prev, w2 as f64),
+                    margin(&b, &a, &next, w2 as f64),
+                );
                 let second: Vec<Point2<f64>> =
-                    edge_samples(img, &a, &b, &centroid, w2, m2, &predict).iter().map(to_ideal).collect();
-                match if second.len() >= 3 { robust_line(&second) } else { None } {
+                    edge_samples(img, &a, &b, &centroid, w2, m2, &predict)
+                        .iter()
+                        .map(to_ideal)
+                        .collect();
+                match if second.len() >= 3 {
+                    robust_line(&second)
+                } else {
+                    None
+                } {
                     Some((l, r, n)) => {
                         rms[e] = r;
                         counts[e] = n;
@@ -393,22 +518,35 @@ fn detect_wing(
                 }
             }
             // Too short for sub-pixel samples: report it rather than guess the corner.
-            None => return Err(ImageDetectionFailure::EdgeFailed { wing, edge: EDGE_NAMES[e] }),
+            None => {
+                return Err(ImageDetectionFailure::EdgeFailed {
+                    wing,
+                    edge: EDGE_NAMES[e],
+                });
+            }
         };
         lines.push(line);
     }
     let mut corners = [Point2::origin(); 4];
     for (i, corner) in corners.iter_mut().enumerate() {
         // Corner i joins edge i-1 and edge i.
-        *corner = lines[(i + 3) % 4]
-            .intersect(&lines[i])
-            .ok_or(ImageDetectionFailure::EdgeFailed { wing, edge: EDGE_NAMES[i] })?;
+        *corner =
+            lines[(i + 3) % 4]
+                .intersect(&lines[i])
+                .ok_or(ImageDetectionFailure::EdgeFailed {
+                    wing,
+                    edge: EDGE_NAMES[i],
+                })?;
         // The coarse hull corner can sit a few pixels off at a blunt tip; far off is a failure.
         if (to_raw(corner) - coarse[i]).norm() > 15.0 {
-            return Err(ImageDetectionFailure::EdgeFailed { wing, edge: EDGE_NAMES[i] });
+            return Err(ImageDetectionFailure::EdgeFailed {
+                wing,
+                edge: EDGE_NAMES[i],
+            });
         }
     }
-    let homography = homography_from_4(&board.wing_corners(), &corners).ok_or(ImageDetectionFailure::NotAQuadrilateral { wing })?;
+    let homography = homography_from_4(&board.wing_corners(), &corners)
+        .ok_or(ImageDetectionFailure::NotAQuadrilateral { wing })?;
     Ok(WingInImage {
         corners_px: corners.map(|c| to_raw(&c)),
         corners,
@@ -431,14 +569,23 @@ pub fn detect_in_image(
     for wing in Wing::BOTH {
         let region = wing_region(img, board, wing, cfg);
         if region.len() < cfg.min_area_px {
-            return Err(ImageDetectionFailure::WingNotFound { wing, area: region.len(), needed: cfg.min_area_px });
+            return Err(ImageDetectionFailure::WingNotFound {
+                wing,
+                area: region.len(),
+                needed: cfg.min_area_px,
+            });
         }
         let (w, h) = (img.width() as i32, img.height() as i32);
-        if region.iter().any(|p| p.x <= 0 || p.y <= 0 || p.x >= w - 1 || p.y >= h - 1) {
+        if region
+            .iter()
+            .any(|p| p.x <= 0 || p.y <= 0 || p.x >= w - 1 || p.y >= h - 1)
+        {
             return Err(ImageDetectionFailure::AtBorder { wing });
         }
-        let hull: Vec<Point2<f64>> =
-            imageproc::geometry::convex_hull(region.clone()).iter().map(|p| Point2::new(p.x as f64, p.y as f64)).collect();
+        let hull: Vec<Point2<f64>> = imageproc::geometry::convex_hull(region.clone())
+            .iter()
+            .map(|p| Point2::new(p.x as f64, p.y as f64))
+            .collect();
         let quad = reduce_to_quad(hull).ok_or(ImageDetectionFailure::NotAQuadrilateral { wing })?;
         // A quadrilateral should cover most of the region's hull.
         if polygon_area(&quad) < 0.6 * region.len() as f64 {
@@ -451,30 +598,46 @@ pub fn detect_in_image(
     let right = label_corners(&coarse[1], &coarse[0]);
     let coarse_mismatch = (left[0] - right[0]).norm().max((left[3] - right[3]).norm());
     if coarse_mismatch > 8.0 {
-        return Err(ImageDetectionFailure::NoSharedFold { mismatch_px: coarse_mismatch });
+        return Err(ImageDetectionFailure::NoSharedFold {
+            mismatch_px: coarse_mismatch,
+        });
     }
     if left[1].x > right[1].x || left[2].x > right[2].x {
         return Err(ImageDetectionFailure::WingsSwapped);
     }
     let l = detect_wing(img, Wing::Left, &left, areas[0], board, camera)?;
     let r = detect_wing(img, Wing::Right, &right, areas[1], board, camera)?;
-    let mismatch = (l.corners[0] - r.corners[0]).norm().max((l.corners[3] - r.corners[3]).norm());
+    let mismatch = (l.corners[0] - r.corners[0])
+        .norm()
+        .max((l.corners[3] - r.corners[3]).norm());
     if mismatch > cfg.max_fold_mismatch_px {
-        return Err(ImageDetectionFailure::NoSharedFold { mismatch_px: mismatch });
+        return Err(ImageDetectionFailure::NoSharedFold {
+            mismatch_px: mismatch,
+        });
     }
-    Ok(ImageBoardDetection { wings: [l, r], ideal_pixels: camera.is_some(), fold_mismatch_px: mismatch })
+    Ok(ImageBoardDetection {
+        wings: [l, r],
+        ideal_pixels: camera.is_some(),
+        fold_mismatch_px: mismatch,
+    })
 }
 
 impl ImageBoardDetection {
     /// Pixel of the fold at height `z_m` (the mean of what the two wings say).
     pub fn fold_pixel(&self, z_m: f64) -> Point2<f64> {
         let p = Point2::new(0.0, z_m);
-        nalgebra::center(&apply_homography(&self.wings[0].homography, &p), &apply_homography(&self.wings[1].homography, &p))
+        nalgebra::center(
+            &apply_homography(&self.wings[0].homography, &p),
+            &apply_homography(&self.wings[1].homography, &p),
+        )
     }
 
     /// Pixel of a wing's slanted edge at height `z_m`.
     pub fn edge_pixel(&self, board: &VBoard, wing: Wing, z_m: f64) -> Point2<f64> {
-        apply_homography(&self.wings[wing.index()].homography, &Point2::new(board.width_at(z_m), z_m))
+        apply_homography(
+            &self.wings[wing.index()].homography,
+            &Point2::new(board.width_at(z_m), z_m),
+        )
     }
 
     /// Pixel of a wing point at wing coordinates `(s, z)`.

@@ -82,10 +82,19 @@ impl VBoard {
             ));
         }
         if !(30.0..=170.0).contains(&self.opening_angle_deg) {
-            return Err(("opening_angle_deg".into(), format!("must be within 30-170 degrees, got {}", self.opening_angle_deg)));
+            return Err((
+                "opening_angle_deg".into(),
+                format!(
+                    "must be within 30-170 degrees, got {}",
+                    self.opening_angle_deg
+                ),
+            ));
         }
         if self.left_wing_rgb == self.right_wing_rgb {
-            return Err(("right_wing_rgb".into(), "the two wings need different colours to be told apart".into()));
+            return Err((
+                "right_wing_rgb".into(),
+                "the two wings need different colours to be told apart".into(),
+            ));
         }
         Ok(())
     }
@@ -97,7 +106,8 @@ impl VBoard {
 
     /// Height at which a wing is `width_m` wide (inverse of [`Self::width_at`]).
     pub fn height_at_width(&self, width_m: f64) -> f64 {
-        (width_m - self.bottom_width_m) * self.fold_height_m / (self.top_width_m - self.bottom_width_m)
+        (width_m - self.bottom_width_m) * self.fold_height_m
+            / (self.top_width_m - self.bottom_width_m)
     }
 
     /// Half the opening angle, radians.

@@ -31,7 +31,12 @@ pub struct ScanDetectorConfig {
 
 impl Default for ScanDetectorConfig {
     fn default() -> Self {
-        ScanDetectorConfig { min_wing_points: 3, angle_tolerance_deg: 20.0, max_line_rms_m: 0.02, min_scans: 3 }
+        ScanDetectorConfig {
+            min_wing_points: 3,
+            angle_tolerance_deg: 20.0,
+            max_line_rms_m: 0.02,
+            min_scans: 3,
+        }
     }
 }
 
@@ -64,7 +69,11 @@ pub enum ScanDetectionFailure {
     #[error("no V-shaped segment of the board's size and angle in any scan")]
     NoCandidate,
     #[error("the board was found in only {found} of {total} scans (need {needed})")]
-    TooFewScans { found: usize, total: usize, needed: usize },
+    TooFewScans {
+        found: usize,
+        total: usize,
+        needed: usize,
+    },
     #[error("the pooled wing fit is poor: {0}")]
     PoorFit(String),
 }
@@ -106,7 +115,9 @@ fn best_split(seg: &[ScanPoint], min_pts: usize) -> Option<(usize, f64)> {
     let m = seg.len();
     let mut best: Option<(usize, f64)> = None;
     for k in min_pts..=m.saturating_sub(min_pts) {
-        let (Some((_, ra)), Some((_, rb))) = (line_of(&seg[..k]), line_of(&seg[k..])) else { continue };
+        let (Some((_, ra)), Some((_, rb))) = (line_of(&seg[..k]), line_of(&seg[k..])) else {
+            continue;
+        };
         let cost = ra * ra * k as f64 + rb * rb * (m - k) as f64;
         if best.is_none_or(|(_, c)| cost < c) {
             best = Some((k, cost));
@@ -122,7 +133,12 @@ fn angle_between(a: &Line2, b: &Line2, apex: &Point2<f64>, ends: [&Point2<f64>; 
     da.angle(&db).to_degrees()
 }
 
-fn candidate(scan_index: usize, seg: &[ScanPoint], board: &VBoard, cfg: &ScanDetectorConfig) -> Option<Candidate> {
+fn candidate(
+    scan_index: usize,
+    seg: &[ScanPoint],
+    board: &VBoard,
+    cfg: &ScanDetectorConfig,
+) -> Option<Candidate> {
     if seg.len() < 2 * cfg.min_wing_points {
         return None;
     }
@@ -146,13 +162,21 @@ fn candidate(scan_index: usize, seg: &[ScanPoint], board: &VBoard, cfg: &ScanDet
     // lie between the two parts.
     let (ll, rl) = ((le - apex).norm(), (re - apex).norm());
     let longest = 1.3 * board.top_width_m + 0.05;
-    if apex.coords.norm() >= le.coords.norm() || apex.coords.norm() >= re.coords.norm() || ll > longest || rl > longest {
+    if apex.coords.norm() >= le.coords.norm()
+        || apex.coords.norm() >= re.coords.norm()
+        || ll > longest
+        || rl > longest
+    {
         return None;
     }
     if (apex - seg[k].position).norm() > 0.1 && (apex - seg[k - 1].position).norm() > 0.1 {
         return None;
     }
-    Some(Candidate { scan: scan_index, apex, wings: [left, right] })
+    Some(Candidate {
+        scan: scan_index,
+        apex,
+        wings: [left, right],
+    })
 }
 
 /// Along-line coordinate of a point on a wing, measured from the apex outwards.
@@ -183,7 +207,9 @@ pub fn detect_in_scans(
     // Cluster by apex: the board is where most scans agree.
     let mut best_cluster: Vec<usize> = Vec::new();
     for c in &candidates {
-        let members: Vec<usize> = (0..candidates.len()).filter(|&j| (candidates[j].apex - c.apex).norm() < 0.15).collect();
+        let members: Vec<usize> = (0..candidates.len())
+            .filter(|&j| (candidates[j].apex - c.apex).norm() < 0.15)
+            .collect();
         let mut scans_in: Vec<usize> = members.iter().map(|&j| candidates[j].scan).collect();
         scans_in.dedup();
         if scans_in.len() > best_cluster.len() {
@@ -191,8 +217,20 @@ pub fn detect_in_scans(
         }
     }
     // One candidate per scan: the one nearest the cluster's median apex.
-    let mx = median(&best_cluster.iter().map(|&j| candidates[j].apex.x).collect::<Vec<_>>()).unwrap_or(0.0);
-    let my = median(&best_cluster.iter().map(|&j| candidates[j].apex.y).collect::<Vec<_>>()).unwrap_or(0.0);
+    let mx = median(
+        &best_cluster
+            .iter()
+            .map(|&j| candidates[j].apex.x)
+            .collect::<Vec<_>>(),
+    )
+    .unwrap_or(0.0);
+    let my = median(
+        &best_cluster
+            .iter()
+            .map(|&j| candidates[j].apex.y)
+            .collect::<Vec<_>>(),
+    )
+    .unwrap_or(0.0);
     let centre = Point2::new(mx, my);
     let mut per_scan: Vec<&Candidate> = Vec::new();
     for s in 0..scans.len() {
@@ -200,14 +238,22 @@ pub fn detect_in_scans(
             .iter()
             .map(|&j| &candidates[j])
             .filter(|c| c.scan == s)
-            .min_by(|a, b| (a.apex - centre).norm().total_cmp(&(b.apex - centre).norm()))
+            .min_by(|a, b| {
+                (a.apex - centre)
+                    .norm()
+                    .total_cmp(&(b.apex - centre).norm())
+            })
         {
             per_scan.push(c);
         }
     }
     let needed = cfg.min_scans.min(scans.len()).max(1);
     if per_scan.len() < needed {
-        return Err(ScanDetectionFailure::TooFewScans { found: per_scan.len(), total: scans.len(), needed });
+        return Err(ScanDetectionFailure::TooFewScans {
+            found: per_scan.len(),
+            total: scans.len(),
+            needed,
+        });
     }
 
     // Pooled fit, then relabel every point by the nearer line and drop outliers, twice.
@@ -217,7 +263,9 @@ pub fn detect_in_scans(
             pooled[w].extend(c.wings[w].iter().map(|p| p.position));
         }
     }
-    let fit = |pts: &[Point2<f64>]| Line2::fit(pts).ok_or_else(|| ScanDetectionFailure::PoorFit("degenerate wing".into()));
+    let fit = |pts: &[Point2<f64>]| {
+        Line2::fit(pts).ok_or_else(|| ScanDetectionFailure::PoorFit("degenerate wing".into()))
+    };
     let (mut lines, mut rms) = {
         let (a, ra) = fit(&pooled[0])?;
         let (b, rb) = fit(&pooled[1])?;
@@ -225,10 +273,15 @@ pub fn detect_in_scans(
     };
     let all: Vec<Point2<f64>> = pooled.iter().flatten().copied().collect();
     for _ in 0..3 {
-        let apex = lines[0].intersect(&lines[1]).ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
+        let apex = lines[0]
+            .intersect(&lines[1])
+            .ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
         let mut next: [Vec<Point2<f64>>; 2] = [Vec::new(), Vec::new()];
         for p in &all {
-            let d = [lines[0].signed_distance(p).abs(), lines[1].signed_distance(p).abs()];
+            let d = [
+                lines[0].signed_distance(p).abs(),
+                lines[1].signed_distance(p).abs(),
+            ];
             let w = if d[0] <= d[1] { 0 } else { 1 };
             // Keep points on the wing's side of the apex and near its line.
             let dir = wing_direction(&lines[w], &apex, &pooled[w]);
@@ -245,10 +298,15 @@ pub fn detect_in_scans(
     }
     for w in 0..2 {
         if rms[w] > cfg.max_line_rms_m {
-            return Err(ScanDetectionFailure::PoorFit(format!("wing {w} RMS {:.1} mm", rms[w] * 1e3)));
+            return Err(ScanDetectionFailure::PoorFit(format!(
+                "wing {w} RMS {:.1} mm",
+                rms[w] * 1e3
+            )));
         }
     }
-    let apex = lines[0].intersect(&lines[1]).ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
+    let apex = lines[0]
+        .intersect(&lines[1])
+        .ok_or_else(|| ScanDetectionFailure::PoorFit("parallel wings".into()))?;
 
     // Ends: each scan's outermost point on the wing, plus half the local sample spacing.
     let mut ends = [Point2::origin(); 2];
@@ -259,17 +317,28 @@ pub fn detect_in_scans(
         // Per scan: the outermost point on the wing and the local sample spacing there.
         let mut lasts: Vec<(f64, f64)> = Vec::new();
         for c in &per_scan {
-            let on_line: Vec<&ScanPoint> =
-                c.wings[w].iter().filter(|p| lines[w].signed_distance(&p.position).abs() <= (3.0 * rms[w]).max(0.004)).collect();
-            let Some(outer) = on_line.iter().max_by(|a, b| along(&apex, &dir, &a.position).total_cmp(&along(&apex, &dir, &b.position)))
-            else {
+            let on_line: Vec<&ScanPoint> = c.wings[w]
+                .iter()
+                .filter(|p| {
+                    lines[w].signed_distance(&p.position).abs() <= (3.0 * rms[w]).max(0.004)
+                })
+                .collect();
+            let Some(outer) = on_line.iter().max_by(|a, b| {
+                along(&apex, &dir, &a.position).total_cmp(&along(&apex, &dir, &b.position))
+            }) else {
                 continue;
             };
             // Only a scan whose next ray outwards saw the background tells where the wing ends:
             // after a dropped sample the last point on the wing may be a whole spacing short.
             let scan = &scans[c.scan];
-            let next = if w == 0 { outer.index + 1 } else { outer.index.wrapping_sub(1) };
-            let sees_background = next < scan.ranges.len() && scan.is_valid(next) && scan.ranges[next] as f64 > outer.range_m + 0.05;
+            let next = if w == 0 {
+                outer.index + 1
+            } else {
+                outer.index.wrapping_sub(1)
+            };
+            let sees_background = next < scan.ranges.len()
+                && scan.is_valid(next)
+                && scan.ranges[next] as f64 > outer.range_m + 0.05;
             if !sees_background {
                 continue;
             }
@@ -291,7 +360,11 @@ pub fn detect_in_scans(
         let values: Vec<f64> = lasts.iter().map(|l| l.0).collect();
         let m = median(&values).unwrap_or(0.0);
         let spacing = median(&lasts.iter().map(|l| l.1).collect::<Vec<_>>()).unwrap_or(0.0);
-        let kept: Vec<(f64, f64)> = lasts.iter().copied().filter(|l| (l.0 - m).abs() <= 0.75 * spacing.max(0.004)).collect();
+        let kept: Vec<(f64, f64)> = lasts
+            .iter()
+            .copied()
+            .filter(|l| (l.0 - m).abs() <= 0.75 * spacing.max(0.004))
+            .collect();
         let kept = if kept.len() >= 2 { kept } else { lasts.clone() };
         // The edge lies past every scan's last point and short of every scan's next sample:
         // with random start phases, the midpoint of the tightest such interval is far sharper
@@ -310,7 +383,9 @@ pub fn detect_in_scans(
     }
     let opening = (ends[0] - apex).angle(&(ends[1] - apex)).to_degrees();
     if (opening - board.opening_angle_deg).abs() > cfg.angle_tolerance_deg {
-        return Err(ScanDetectionFailure::PoorFit(format!("opening angle {opening:.1} deg")));
+        return Err(ScanDetectionFailure::PoorFit(format!(
+            "opening angle {opening:.1} deg"
+        )));
     }
     Ok(ScanBoardDetection {
         apex,
@@ -329,7 +404,8 @@ pub fn detect_in_scans(
 /// Unit direction of a wing line pointing from the apex towards the wing's points.
 fn wing_direction(line: &Line2, apex: &Point2<f64>, points: &[Point2<f64>]) -> Vector2<f64> {
     let d = line.direction();
-    let mean: Vector2<f64> = points.iter().map(|p| p - apex).sum::<Vector2<f64>>() / points.len().max(1) as f64;
+    let mean: Vector2<f64> =
+        points.iter().map(|p| p - apex).sum::<Vector2<f64>>() / points.len().max(1) as f64;
     if mean.dot(&d) >= 0.0 { d } else { -d }
 }
 
