@@ -57,6 +57,9 @@ pub struct ProportionSample {
     /// Where, from the camera's foot on the floor.
     pub range_m: f64,
     pub bearing_deg: f64,
+    /// Height between the two scan planes used here: the calibrated planes' when both LiDARs
+    /// have an extrinsic, else the rig's mounting heights'.
+    pub height_difference_m: f64,
     pub u_px: f64,
     pub v_lower_px: f64,
     pub v_upper_px: f64,
@@ -271,17 +274,26 @@ fn proportion_factors(
                     base_from_camera.translation.x + range * b.cos(),
                     base_from_camera.translation.y + range * b.sin(),
                 );
-                let in_lidar = |base_from_lidar: &Pose3, h: f64| {
-                    let p = base_from_lidar.inverse() * Point3::new(x, y, h);
-                    Point2::new(p.x, p.y)
+                // Where the vertical line at (x, y) crosses a scan plane (base frame height),
+                // and that crossing in the LiDAR's frame.
+                let crossing = |base_from_lidar: &Pose3| {
+                    let n = base_from_lidar.rotation * nalgebra::Vector3::z();
+                    let t = base_from_lidar.translation.vector;
+                    let z = t.z - (n.x * (x - t.x) + n.y * (y - t.y)) / n.z;
+                    let p = base_from_lidar.inverse() * Point3::new(x, y, z);
+                    (z, Point2::new(p.x, p.y))
                 };
-                let (Some(uv_lo), Some(uv_up)) = (
-                    lo.result.pixel(&in_lidar(base_from_lo, *h_lo)),
-                    up.result.pixel(&in_lidar(base_from_up, *h_up)),
-                ) else {
+                let ((z_lo, p_lo), (z_up, p_up)) = (crossing(base_from_lo), crossing(base_from_up));
+                let (Some(uv_lo), Some(uv_up)) = (lo.result.pixel(&p_lo), up.result.pixel(&p_up))
+                else {
                     continue;
                 };
-                let k = dh / (uv_lo.y - uv_up.y);
+                // The paper's height difference is the measured mounting heights'; with both
+                // extrinsics calibrated, the scan planes' own difference at this place is better.
+                let both_calibrated =
+                    lo.result.extrinsic.is_some() && up.result.extrinsic.is_some();
+                let dh_here = if both_calibrated { z_up - z_lo } else { dh };
+                let k = dh_here / (uv_lo.y - uv_up.y);
                 let k_true = truth.and_then(|t| {
                     let cam = PinholeCamera::new(u32::MAX, u32::MAX, t.intrinsics);
                     let camera_from_base = t.base_from_camera.to_pose().ok()?.inverse();
@@ -307,6 +319,7 @@ fn proportion_factors(
                     Some((z_up - z_lo) / (v_lo - v_up))
                 });
                 samples.push(ProportionSample {
+                    height_difference_m: dh_here,
                     range_m: range,
                     bearing_deg: bearing,
                     u_px: 0.5 * (uv_lo.x + uv_up.x),
