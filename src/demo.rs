@@ -40,15 +40,21 @@ pub struct WrittenFiles {
     pub overlays: Vec<PathBuf>,
 }
 
-fn write(path: &Path, text: &str) -> Result<(), OutputError> {
-    if let Some(parent) = path.parent()
-        && !parent.as_os_str().is_empty()
-    {
-        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
-            path: parent.into(),
-            source,
-        })?;
+/// Creates the folder a file goes into.
+fn ensure_parent(path: &Path) -> Result<(), OutputError> {
+    match path.parent() {
+        Some(parent) if !parent.as_os_str().is_empty() => {
+            std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
+                path: parent.into(),
+                source,
+            })
+        }
+        _ => Ok(()),
     }
+}
+
+fn write(path: &Path, text: &str) -> Result<(), OutputError> {
+    ensure_parent(path)?;
     std::fs::write(path, text).map_err(|source| OutputError::Write {
         path: path.into(),
         source,
@@ -67,14 +73,7 @@ pub fn calibrate_and_write(
         calibrate_session(session, rig, rig_path, &VBoardCalibrationConfig::default())?;
     let dir = out_rig.parent().map(Path::to_path_buf).unwrap_or_default();
     let calibrated = calibrated_rig(rig, &report, &report.camera);
-    if let Some(parent) = out_rig.parent()
-        && !parent.as_os_str().is_empty()
-    {
-        std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
-            path: parent.into(),
-            source,
-        })?;
-    }
+    ensure_parent(out_rig)?;
     calibrated.save(
         out_rig,
         &format!("Calibrated by `lidarcam calibrate vboard` from {}.\nbase_from_lidar = base_from_camera (nominal) * camera_from_lidar (calibrated).", session.dir.display()),
@@ -114,12 +113,7 @@ pub fn calibrate_and_write(
         let p = dir
             .join("overlays")
             .join(format!("pose_{:03}.png", pose.index));
-        if let Some(parent) = p.parent() {
-            std::fs::create_dir_all(parent).map_err(|source| OutputError::Write {
-                path: parent.into(),
-                source,
-            })?;
-        }
+        ensure_parent(&p)?;
         img.save(&p).map_err(|source| OutputError::Image {
             path: p.clone(),
             source,

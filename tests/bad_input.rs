@@ -24,6 +24,21 @@ fn rig_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml")
 }
 
+/// `lidarcam calibrate vboard` with the default rig on `data`, plus `extra` arguments.
+fn calibrate_cli(data: &Path, extra: &[&str]) -> (bool, String, String) {
+    let rig = rig_path();
+    let mut args = vec![
+        "calibrate",
+        "vboard",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    lidarcam(&args)
+}
+
 fn write_session(name: &str, poses: usize, seed: u64) -> PathBuf {
     let sim = common::session(poses, seed);
     let dir = tempdir(name);
@@ -92,14 +107,7 @@ fn unreadable_files_in_a_session_are_named() {
         b"{\"scans\": [{\"stamp\": 0.0,",
     )
     .unwrap();
-    let (ok, _, err) = lidarcam(&[
-        "calibrate",
-        "vboard",
-        "--rig",
-        rig_path().to_str().unwrap(),
-        "--data",
-        dir.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = calibrate_cli(&dir, &[]);
     assert!(!ok);
     assert!(
         err.contains("pose_001/lidar_high.json") && err.contains("line 1"),
@@ -107,14 +115,7 @@ fn unreadable_files_in_a_session_are_named() {
     );
     std::fs::write(dir.join("pose_001/lidar_high.json"), b"{}").unwrap();
     std::fs::write(dir.join("pose_002/camera.png"), b"not a png").unwrap();
-    let (ok, _, err) = lidarcam(&[
-        "calibrate",
-        "vboard",
-        "--rig",
-        rig_path().to_str().unwrap(),
-        "--data",
-        dir.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = calibrate_cli(&dir, &[]);
     assert!(!ok);
     assert!(
         err.contains("lidar_high.json") || err.contains("camera.png"),
@@ -126,14 +127,7 @@ fn unreadable_files_in_a_session_are_named() {
 #[test]
 fn too_few_poses_is_a_clear_error() {
     let dir = write_session("too-few", 3, 22);
-    let (ok, _, err) = lidarcam(&[
-        "calibrate",
-        "vboard",
-        "--rig",
-        rig_path().to_str().unwrap(),
-        "--data",
-        dir.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = calibrate_cli(&dir, &[]);
     assert!(!ok);
     assert!(
         err.contains("only 3 usable poses, at least 4 are needed"),
@@ -161,15 +155,7 @@ fn board_missing_from_some_poses_is_reported_and_the_rest_calibrate() {
         serde_json::to_vec(&lidarcam::session::ScanFile { scans: empty }).unwrap(),
     )
     .unwrap();
-    let (ok, out, err) = lidarcam(&[
-        "calibrate",
-        "vboard",
-        "--rig",
-        rig_path().to_str().unwrap(),
-        "--data",
-        dir.to_str().unwrap(),
-        "--json",
-    ]);
+    let (ok, out, err) = calibrate_cli(&dir, &["--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let skipped = v["skipped"].as_array().unwrap();
