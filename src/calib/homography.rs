@@ -34,7 +34,7 @@ pub fn normalized(h: &Matrix3<f64>) -> Matrix3<f64> {
 }
 
 /// Hartley's conditioning: translate to the centroid, scale to mean distance sqrt(2).
-fn conditioner(points: &[Point2<f64>]) -> Option<Matrix3<f64>> {
+pub(crate) fn conditioner(points: &[Point2<f64>]) -> Option<Matrix3<f64>> {
     let n = points.len() as f64;
     let c = points
         .iter()

@@ -130,13 +130,9 @@ impl<'a> PoseCorrespondences<'a> {
     }
 }
 
-/// Hartley-style conditioner for a point set.
+/// Hartley conditioner for a point set (identity when the points coincide).
 fn conditioner(points: &[Point2<f64>]) -> Matrix3<f64> {
-    let n = points.len().max(1) as f64;
-    let c = points.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
-    let d = points.iter().map(|p| (p.coords - c).norm()).sum::<f64>() / n;
-    let s = std::f64::consts::SQRT_2 / d.max(1e-9);
-    Matrix3::new(s, 0.0, -s * c.x, 0.0, s, -s * c.y, 0.0, 0.0, 1.0)
+    homography::conditioner(points).unwrap_or_else(Matrix3::identity)
 }
 
 /// The joint fit of a homography and the crossing heights of every pose.

@@ -126,11 +126,9 @@ fn best_split(seg: &[ScanPoint], min_pts: usize) -> Option<(usize, f64)> {
     best
 }
 
-fn angle_between(a: &Line2, b: &Line2, apex: &Point2<f64>, ends: [&Point2<f64>; 2]) -> f64 {
-    let da = (ends[0] - apex).normalize();
-    let db = (ends[1] - apex).normalize();
-    let _ = (a, b);
-    da.angle(&db).to_degrees()
+/// Opening angle at the apex between the two wing ends, degrees.
+fn opening_angle_deg(apex: &Point2<f64>, ends: [&Point2<f64>; 2]) -> f64 {
+    (ends[0] - apex).angle(&(ends[1] - apex)).to_degrees()
 }
 
 fn candidate(
@@ -154,7 +152,7 @@ fn candidate(
     // Scan order is counter-clockwise, so the second part is the left wing.
     let (right, left) = (seg[..k].to_vec(), seg[k..].to_vec());
     let (le, re) = (left[left.len() - 1].position, right[0].position);
-    let angle = angle_between(&la, &lb, &apex, [&le, &re]);
+    let angle = opening_angle_deg(&apex, [&le, &re]);
     if (angle - board.opening_angle_deg).abs() > cfg.angle_tolerance_deg {
         return None;
     }
@@ -381,7 +379,7 @@ pub fn detect_in_scans(
         lengths[w] = mean;
         ends[w] = apex + dir * mean;
     }
-    let opening = (ends[0] - apex).angle(&(ends[1] - apex)).to_degrees();
+    let opening = opening_angle_deg(&apex, [&ends[0], &ends[1]]);
     if (opening - board.opening_angle_deg).abs() > cfg.angle_tolerance_deg {
         return Err(ScanDetectionFailure::PoorFit(format!(
             "opening angle {opening:.1} deg"
