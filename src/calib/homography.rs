@@ -168,17 +168,14 @@ pub fn ransac(
 
 /// The 8 free parameters of a homography with `H[(2, 2)] = 1`.
 pub fn to_params(h: &Matrix3<f64>) -> [f64; 8] {
+    let r = to_row_major(h);
+    [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]]
+}
+
+/// The nine elements of `h`, row-major, scaled so that the last is 1 (the file and JSON form).
+pub fn to_row_major(h: &Matrix3<f64>) -> [f64; 9] {
     let h = normalized(h);
-    [
-        h[(0, 0)],
-        h[(0, 1)],
-        h[(0, 2)],
-        h[(1, 0)],
-        h[(1, 1)],
-        h[(1, 2)],
-        h[(2, 0)],
-        h[(2, 1)],
-    ]
+    std::array::from_fn(|i| h[(i / 3, i % 3)])
 }
 
 pub fn from_params(p: &[f64]) -> Matrix3<f64> {

@@ -215,21 +215,16 @@ pub fn detect_in_scans(
         }
     }
     // One candidate per scan: the one nearest the cluster's median apex.
-    let mx = median(
-        &best_cluster
-            .iter()
-            .map(|&j| candidates[j].apex.x)
-            .collect::<Vec<_>>(),
-    )
-    .unwrap_or(0.0);
-    let my = median(
-        &best_cluster
-            .iter()
-            .map(|&j| candidates[j].apex.y)
-            .collect::<Vec<_>>(),
-    )
-    .unwrap_or(0.0);
-    let centre = Point2::new(mx, my);
+    let median_of = |coord: fn(&Point2<f64>) -> f64| {
+        median(
+            &best_cluster
+                .iter()
+                .map(|&j| coord(&candidates[j].apex))
+                .collect::<Vec<_>>(),
+        )
+        .unwrap_or(0.0)
+    };
+    let centre = Point2::new(median_of(|p| p.x), median_of(|p| p.y));
     let mut per_scan: Vec<&Candidate> = Vec::new();
     for s in 0..scans.len() {
         if let Some(c) = best_cluster
