@@ -20,10 +20,13 @@
 pub mod calib;
 pub mod camera;
 pub mod demo;
+pub mod devices;
 pub mod geometry;
 pub mod lidar2d;
+pub mod log;
 pub mod overlay;
 pub mod rig;
+pub mod rplidar;
 pub mod session;
 pub mod sim;
 pub mod vboard;

@@ -8,6 +8,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 
+mod cli;
+
 use lidarcam::demo::{calibrate_and_write, notes, summary_table};
 use lidarcam::lidar2d::LidarModel;
 use lidarcam::rig::{Rig, default_rig};
@@ -51,10 +53,55 @@ enum Command {
         #[command(subcommand)]
         what: CalibrateCommand,
     },
+    /// RPLiDAR devices: information, scans, an emulator, offline decoding of captures.
+    Lidar {
+        #[command(subcommand)]
+        what: cli::lidar::LidarCommand,
+    },
+    /// Record every LiDAR of a rig (and its camera, from an image folder) into an MCAP log.
+    Record {
+        #[arg(long)]
+        rig: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Seconds to record (default: until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Override a LiDAR's port: NAME=PORT (repeatable).
+        #[arg(long, value_parser = cli::log::parse_lidar_port)]
+        lidar: Vec<(String, String)>,
+        /// Scan mode for every LiDAR (id or name).
+        #[arg(long)]
+        mode: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Inspect logs (MCAP or ROS 1 bags).
+    Log {
+        #[command(subcommand)]
+        what: cli::log::LogCommand,
+    },
 }
 
 #[derive(Subcommand)]
 enum SimCommand {
+    /// The robot driving past known objects: scans of every LiDAR, camera frames, odometry
+    /// and the truth, as an MCAP log like `record` writes.
+    Drive {
+        #[arg(long)]
+        rig: PathBuf,
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Camera frames per second.
+        #[arg(long, default_value_t = 5.0)]
+        fps: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// A V-board calibration session: per pose, scans of each LiDAR and one image, plus the truth.
     Vboard {
         #[arg(long)]
@@ -116,6 +163,16 @@ fn print_json(value: &serde_json::Value) -> Result<()> {
 fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Lidar { what } => cli::lidar::run(what)?,
+        Command::Record {
+            rig,
+            out,
+            duration,
+            lidar,
+            mode,
+            json,
+        } => cli::log::run_record(rig, out, duration, lidar, mode, json)?,
+        Command::Log { what } => cli::log::run(what)?,
         Command::Demo {
             out,
             seed,
@@ -166,6 +223,51 @@ fn run() -> Result<()> {
                     out.display(),
                     calib_s,
                     start.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Command::Sim {
+            what:
+                SimCommand::Drive {
+                    rig,
+                    seconds,
+                    out,
+                    seed,
+                    fps,
+                    json,
+                },
+        } => {
+            let rig_file = Rig::load(&rig)?;
+            if !(seconds > 0.0 && seconds <= 3600.0) {
+                bail!("--seconds must be in (0, 3600], got {seconds}");
+            }
+            if !(fps > 0.0 && fps <= 60.0) {
+                bail!("--fps must be in (0, 60], got {fps}");
+            }
+            let mut cfg = lidarcam::sim::drive::DriveConfig::new(seconds, seed);
+            cfg.camera_fps = fps;
+            let start = Instant::now();
+            let report = lidarcam::sim::drive::simulate_drive(&rig_file, &cfg, &out)?;
+            if json {
+                let mut v = serde_json::to_value(&report)?;
+                v["out"] = serde_json::to_value(&out)?;
+                v["elapsed_seconds"] = start.elapsed().as_secs_f64().into();
+                print_json(&v)?;
+            } else {
+                println!(
+                    "wrote {} ({:.1} s, {:.1} m driven, {} objects): {} images, {} odometry messages, scans {}",
+                    out.display(),
+                    report.seconds,
+                    report.path_length_m,
+                    report.objects.len(),
+                    report.images,
+                    report.odometry,
+                    report
+                        .scans
+                        .iter()
+                        .map(|(n, c)| format!("{n} {c}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 );
             }
         }
@@ -241,6 +343,7 @@ fn run() -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -151,6 +151,13 @@ pub struct CameraSpec {
     pub intrinsics: Option<Intrinsics>,
     /// Pose of the camera's optical frame on the base (nominal).
     pub base_from_camera: PoseRecord,
+    /// Where frames come from when recording: a folder of PNG or JPEG images (played in name
+    /// order), or a V4L2 device such as `/dev/video0`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+    /// Frame rate when recording. Default: 10.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fps: Option<f64>,
 }
 
 impl CameraSpec {

@@ -1,24 +1,13 @@
 //! Bad input: clear errors, non-zero exits, no panics; usable poses still calibrate.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use lidarcam::session::Session;
 
 use crate::common;
 use crate::end_to_end::tempdir;
 
-fn lidarcam(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_lidarcam"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
+use crate::common::lidarcam;
 
 fn rig_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml")

@@ -26,3 +26,21 @@ pub fn session(poses: usize, seed: u64) -> Arc<SimulatedSession> {
     cache.lock().unwrap().push(((poses, seed), s.clone()));
     s
 }
+
+/// Runs the `lidarcam` binary: (success, stdout, stderr).
+pub fn lidarcam(args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lidarcam"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// A fresh path for a pseudo-terminal link, unique to this process and `name`.
+pub fn link_path(name: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("lidarcam-{}-{name}", std::process::id()))
+}

@@ -5,4 +5,5 @@
 mod bad_input;
 mod common;
 mod detection;
+mod devices;
 mod end_to_end;

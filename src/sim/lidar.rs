@@ -13,7 +13,9 @@ use crate::sim::Scene;
 /// Incidence beyond which nothing comes back (angle from the surface normal).
 const MAX_INCIDENCE_DEG: f64 = 80.0;
 
-/// Simulates one revolution starting at `stamp_s`, for a LiDAR at `world_from_lidar`.
+/// Simulates one revolution starting at `stamp_s`, for a LiDAR at `world_from_lidar`. Rays
+/// come in counter-clockwise order with a positive `time_increment` (static scenes, where the
+/// spin direction does not matter).
 pub fn simulate_scan(
     scene: &Scene,
     spec: &ModelSpec,
@@ -22,23 +24,59 @@ pub fn simulate_scan(
     stamp_s: f64,
     rng: &mut impl Rng,
 ) -> LaserScan {
+    simulate_revolution(
+        scene,
+        spec,
+        noise,
+        &|_| *world_from_lidar,
+        stamp_s,
+        Spin::CounterClockwise,
+        rng,
+    )
+}
+
+/// Which way the beam turns: real RPLiDARs turn clockwise (seen from above).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Spin {
+    CounterClockwise,
+    Clockwise,
+}
+
+/// Simulates one revolution whose first measured ray is at `start_s`, each ray cast from the
+/// pose `world_from_lidar_at(t)` at its own time (a moving robot). With [`Spin::Clockwise`] the
+/// scan follows the driver's convention ([`crate::rplidar::scan`]): `ranges[0]` is the last ray
+/// measured, `stamp` its time, and `time_increment` negative.
+pub fn simulate_revolution(
+    scene: &Scene,
+    spec: &ModelSpec,
+    noise: &RangeNoise,
+    world_from_lidar_at: &dyn Fn(f64) -> Pose3,
+    start_s: f64,
+    spin: Spin,
+    rng: &mut impl Rng,
+) -> LaserScan {
     let std_normal = Normal::new(0.0, 1.0).expect("unit normal");
     let rate = spec.scan_rate_hz * (1.0 + spec.motor_jitter * std_normal.sample(rng));
     let samples_per_s = 360.0 * spec.scan_rate_hz / spec.angular_step_deg;
     let count = (samples_per_s / rate).round().max(8.0) as usize;
     let increment = std::f64::consts::TAU / count as f64;
+    let dt = 1.0 / (rate * count as f64);
     // The first ray falls anywhere within one step of -pi, as a free-running motor gives.
     let angle_min = -std::f64::consts::PI + rng.random::<f64>() * increment;
-    let origin: Point3<f64> = world_from_lidar.translation.vector.into();
     let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
-    let mut ranges = Vec::with_capacity(count);
-    let mut intensities = Vec::with_capacity(count);
-    for i in 0..count {
+    let mut ranges = vec![0.0f32; count];
+    let mut intensities = vec![0.0f32; count];
+    for k in 0..count {
+        // k counts rays in the order they are measured.
+        let i = match spin {
+            Spin::CounterClockwise => k,
+            Spin::Clockwise => count - 1 - k,
+        };
+        let world_from_lidar = world_from_lidar_at(start_s + k as f64 * dt);
+        let origin: Point3<f64> = world_from_lidar.translation.vector.into();
         let reported = angle_min + increment * i as f64;
         let beam = reported + spec.angle_jitter_deg.to_radians() * std_normal.sample(rng);
         let dir = world_from_lidar.rotation * Vector3::new(beam.cos(), beam.sin(), 0.0);
-        let mut range = 0.0f32;
-        let mut quality = 0.0f32;
         if let Some(hit) = scene.cast(&origin, &dir) {
             let reflectivity = scene.materials[hit.material].reflectivity;
             let cos_incidence = hit.normal.dot(&dir).abs();
@@ -49,20 +87,22 @@ pub fn simulate_scan(
                 && r >= spec.range_min_m
                 && r <= spec.range_max_m
             {
-                range = r as f32;
-                quality = (47.0 * reflectivity * cos_incidence.sqrt())
+                ranges[i] = r as f32;
+                intensities[i] = (47.0 * reflectivity * cos_incidence.sqrt())
                     .round()
                     .clamp(1.0, 63.0) as f32;
             }
         }
-        ranges.push(range);
-        intensities.push(quality);
     }
+    let (stamp, time_increment) = match spin {
+        Spin::CounterClockwise => (start_s, dt),
+        Spin::Clockwise => (start_s + (count - 1) as f64 * dt, -dt),
+    };
     LaserScan {
-        stamp: stamp_s,
+        stamp,
         angle_min,
         angle_increment: increment,
-        time_increment: 1.0 / (rate * count as f64),
+        time_increment,
         range_min: spec.range_min_m,
         range_max: spec.range_max_m,
         ranges,

@@ -8,9 +8,11 @@
 //! - [`camera`]: image rendering with anti-aliasing (stratified supersampling, a box filter,
 //!   so edges have true sub-pixel positions), lens distortion, exposure and noise;
 //! - [`lidar`]: RPLiDAR scans (angular step, rate, range noise, dropouts, jitter);
-//! - [`vboard`]: whole V-board calibration sessions with their truth.
+//! - [`vboard`]: whole V-board calibration sessions with their truth;
+//! - [`drive`]: a drive past known objects, written as an MCAP log with its truth.
 
 pub mod camera;
+pub mod drive;
 pub mod lidar;
 pub mod scene;
 pub mod vboard;

@@ -193,6 +193,17 @@ impl Scene {
     /// A furnished room around the origin: floor with large low-contrast tiles, four walls, a
     /// ceiling, a cabinet and a box off to the sides (out of the calibration area).
     pub fn room() -> Scene {
+        let mut s = Scene::bare_room(-3.0, 5.5, -4.0, 4.0);
+        let cabinet = s.add_material(Material::plain([0.35, 0.25, 0.18], 0.5));
+        let carton = s.add_material(Material::plain([0.6, 0.5, 0.35], 0.7));
+        let p = Point3::new;
+        s.add_box(p(-1.5, 3.6, 0.0), Vector3::new(1.0, 0.5, 0.9), 0.0, cabinet);
+        s.add_box(p(0.8, -3.2, 0.0), Vector3::new(0.5, 0.4, 0.35), 0.3, carton);
+        s
+    }
+
+    /// An empty room spanning `[x0, x1] x [y0, y1]`: tiled floor, four walls, a ceiling.
+    pub fn bare_room(x0: f64, x1: f64, y0: f64, y1: f64) -> Scene {
         let mut s = Scene::empty();
         let floor = s.add_material(Material {
             albedo: [0.55, 0.47, 0.38],
@@ -203,9 +214,7 @@ impl Scene {
         let wall = s.add_material(Material::plain([0.78, 0.77, 0.74], 0.8));
         let wall2 = s.add_material(Material::plain([0.70, 0.72, 0.76], 0.8));
         let ceiling = s.add_material(Material::plain([0.9, 0.9, 0.9], 0.8));
-        let cabinet = s.add_material(Material::plain([0.35, 0.25, 0.18], 0.5));
-        let carton = s.add_material(Material::plain([0.6, 0.5, 0.35], 0.7));
-        let (x0, x1, y0, y1, top) = (-3.0, 5.5, -4.0, 4.0, 2.6);
+        let top = 2.6;
         let p = Point3::new;
         s.add_polygon(
             vec![
@@ -261,9 +270,57 @@ impl Scene {
             ],
             wall2,
         );
-        s.add_box(p(-1.5, 3.6, 0.0), Vector3::new(1.0, 0.5, 0.9), 0.0, cabinet);
-        s.add_box(p(0.8, -3.2, 0.0), Vector3::new(0.5, 0.4, 0.35), 0.3, carton);
         s
+    }
+
+    /// Adds an upright cone (a pyramid of `sides` faces) with its base centred at `centre`.
+    pub fn add_cone(
+        &mut self,
+        centre: Point3<f64>,
+        radius: f64,
+        height: f64,
+        sides: usize,
+        material: usize,
+    ) {
+        let apex = centre + Vector3::new(0.0, 0.0, height);
+        let rim = |k: usize| {
+            let a = std::f64::consts::TAU * k as f64 / sides as f64;
+            centre + Vector3::new(radius * a.cos(), radius * a.sin(), 0.0)
+        };
+        for k in 0..sides {
+            self.add_polygon(vec![rim(k), rim(k + 1), apex], material);
+        }
+    }
+
+    /// Adds a ball (a polyhedron of `rings` x `segments` quads) resting on the floor at
+    /// `centre` (the point below its centre).
+    pub fn add_ball(
+        &mut self,
+        centre: Point3<f64>,
+        radius: f64,
+        rings: usize,
+        segments: usize,
+        material: usize,
+    ) {
+        let c = centre + Vector3::new(0.0, 0.0, radius);
+        let at = |ring: usize, seg: usize| {
+            let polar = std::f64::consts::PI * ring as f64 / rings as f64;
+            let az = std::f64::consts::TAU * seg as f64 / segments as f64;
+            c + radius * Vector3::new(polar.sin() * az.cos(), polar.sin() * az.sin(), polar.cos())
+        };
+        for ring in 0..rings {
+            for seg in 0..segments {
+                let (a, b) = (at(ring, seg), at(ring, seg + 1));
+                let (d, e) = (at(ring + 1, seg), at(ring + 1, seg + 1));
+                if ring == 0 {
+                    self.add_polygon(vec![a, d, e], material);
+                } else if ring == rings - 1 {
+                    self.add_polygon(vec![a, d, b], material);
+                } else {
+                    self.add_polygon(vec![a, d, e, b], material);
+                }
+            }
+        }
     }
 
     /// Adds a V-board standing at `world_from_board` (see [`crate::vboard`] for its frame).

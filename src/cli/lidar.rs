@@ -1,0 +1,334 @@
+//! `lidarcam lidar ...`: talk to an RPLiDAR, emulate one, decode a capture.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Subcommand;
+use serde_json::json;
+
+use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, Faults};
+use lidarcam::devices::{Rplidar, RplidarConfig};
+use lidarcam::lidar2d::LidarModel;
+use lidarcam::rig::Rig;
+use lidarcam::rplidar::decode_capture;
+
+use crate::{parse_model, print_json};
+
+#[derive(Subcommand)]
+pub enum LidarCommand {
+    /// Device information, health and scan modes.
+    Info {
+        #[arg(long)]
+        port: String,
+        #[arg(long, default_value_t = 115_200)]
+        baud: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Scan and print revolutions in the ROS LaserScan form.
+    Scan {
+        #[arg(long)]
+        port: String,
+        #[arg(long, default_value_t = 115_200)]
+        baud: u32,
+        /// Scan mode id or name (default: the typical mode if decodable, else the fastest
+        /// decodable one).
+        #[arg(long)]
+        mode: Option<String>,
+        /// Revolutions to read.
+        #[arg(long, default_value_t = 1)]
+        count: usize,
+        /// Also save every byte sent and received, in order, for `lidar decode`.
+        #[arg(long)]
+        capture: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Decode a raw byte capture of a session offline (host commands may be interleaved).
+    Decode {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Behave like an RPLiDAR on a pseudo-terminal linked at PATH.
+    Emulate {
+        #[arg(long)]
+        link: PathBuf,
+        #[arg(long, value_parser = parse_model, default_value = "a1")]
+        model: LidarModel,
+        /// Place the LiDAR as this rig places LiDAR `--lidar` (and take its model).
+        #[arg(long, requires = "lidar")]
+        rig: Option<PathBuf>,
+        #[arg(long, requires = "rig")]
+        lidar: Option<String>,
+        /// Serial number to report (up to 32 hex digits).
+        #[arg(long)]
+        serial: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Probability per written piece of scan data of a junk burst.
+        #[arg(long, default_value_t = 0.0)]
+        junk_rate: f64,
+        /// Probability that any byte of scan data is dropped.
+        #[arg(long, default_value_t = 0.0)]
+        drop_rate: f64,
+        /// Stall (send nothing) every S seconds of scanning...
+        #[arg(long)]
+        stall_every: Option<f64>,
+        /// ...for this long.
+        #[arg(long, default_value_t = 3.0)]
+        stall_for: f64,
+        /// Hang up every S seconds (the link disappears)...
+        #[arg(long)]
+        hangup_every: Option<f64>,
+        /// ...and come back after this long.
+        #[arg(long, default_value_t = 1.0)]
+        down_for: f64,
+    },
+}
+
+pub fn parse_serial(s: &str) -> Result<[u8; 16]> {
+    let s = s.trim();
+    if s.len() > 32 || !s.len().is_multiple_of(2) || !s.chars().all(|c| c.is_ascii_hexdigit()) {
+        bail!("--serial must be up to 32 hex digits (an even number), got `{s}`");
+    }
+    let mut out = [0u8; 16];
+    for (i, pair) in s.as_bytes().chunks(2).enumerate() {
+        out[i] = u8::from_str_radix(std::str::from_utf8(pair)?, 16)?;
+    }
+    Ok(out)
+}
+
+/// A flag set by Ctrl-C (installed once per process).
+pub fn interrupted() -> Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        if let Err(e) = ctrlc::set_handler(move || f.store(true, Ordering::SeqCst)) {
+            eprintln!("warning: cannot catch Ctrl-C: {e}");
+        }
+        flag
+    })
+    .clone()
+}
+
+pub fn run(cmd: LidarCommand) -> Result<()> {
+    match cmd {
+        LidarCommand::Info { port, baud, json } => {
+            let mut lidar = Rplidar::connect(RplidarConfig::new(&port, baud))?;
+            let health = lidar.health()?;
+            let (modes, typical) = lidar.scan_modes()?;
+            let info = lidar.info().clone();
+            if json {
+                print_json(&json!({
+                    "port": port,
+                    "baud": baud,
+                    "model": info.model_name(),
+                    "model_id": info.model,
+                    "firmware": info.firmware(),
+                    "hardware": info.hardware,
+                    "serial": info.serial_hex(),
+                    "health": health.status_name(),
+                    "health_error_code": health.error_code,
+                    "typical_mode": typical,
+                    "scan_modes": modes.iter().map(|m| json!({
+                        "id": m.id,
+                        "name": m.name,
+                        "answer_type": format!("0x{:02X}", m.answer_type),
+                        "us_per_sample": m.us_per_sample,
+                        "max_distance_m": m.max_distance_m,
+                        "decodable": m.is_decodable(),
+                    })).collect::<Vec<_>>(),
+                }))?;
+            } else {
+                println!("port      {port} at {baud} baud");
+                println!("model     {} (0x{:02X})", info.model_name(), info.model);
+                println!("firmware  {}", info.firmware());
+                println!("hardware  {}", info.hardware);
+                println!("serial    {}", info.serial_hex());
+                println!("health    {health}");
+                println!("scan modes (typical: {typical}):");
+                for m in &modes {
+                    println!(
+                        "  {:>2} {:<12} answer 0x{:02X}  {:>7.2} us/sample  {:>5.1} m{}",
+                        m.id,
+                        m.name,
+                        m.answer_type,
+                        m.us_per_sample,
+                        m.max_distance_m,
+                        if m.is_decodable() {
+                            ""
+                        } else {
+                            "  (not decoded here)"
+                        }
+                    );
+                }
+            }
+        }
+        LidarCommand::Scan {
+            port,
+            baud,
+            mode,
+            count,
+            capture,
+            json,
+        } => {
+            let mut lidar = Rplidar::connect(RplidarConfig::new(&port, baud))?;
+            if let Some(path) = &capture {
+                let file = std::fs::File::create(path)
+                    .with_context(|| format!("creating {}", path.display()))?;
+                lidar.set_capture(Box::new(std::io::BufWriter::new(file)));
+            }
+            let mode = lidar.choose_mode(mode.as_deref())?;
+            lidar.start_scan(&mode)?;
+            let mut scans = Vec::with_capacity(count);
+            for _ in 0..count {
+                scans.push(lidar.next_scan()?);
+            }
+            lidar.stop()?;
+            let stats = lidar.stats();
+            if json {
+                print_json(&json!({
+                    "mode": {"id": mode.id, "name": mode.name},
+                    "scans": scans,
+                    "stats": stats,
+                }))?;
+            } else {
+                println!(
+                    "mode {} ({}), {} revolution(s)",
+                    mode.id,
+                    mode.name,
+                    scans.len()
+                );
+                for s in &scans {
+                    let valid = (0..s.ranges.len()).filter(|&i| s.is_valid(i)).count();
+                    println!(
+                        "  stamp {:.6}  {} rays, {} returns, angle_min {:.4} rad, increment {:.5} rad, time_increment {:.3e} s",
+                        s.stamp,
+                        s.ranges.len(),
+                        valid,
+                        s.angle_min,
+                        s.angle_increment,
+                        s.time_increment
+                    );
+                }
+                println!(
+                    "skipped {} bytes, {} resyncs",
+                    stats.decode.skipped_bytes, stats.decode.resyncs
+                );
+            }
+        }
+        LidarCommand::Decode { input, json } => {
+            let bytes =
+                std::fs::read(&input).with_context(|| format!("reading {}", input.display()))?;
+            let decoded = decode_capture(&bytes);
+            if json {
+                print_json(&json!({
+                    "input": input,
+                    "bytes": bytes.len(),
+                    "scans": decoded.scans.iter().map(|s| json!({
+                        "samples": s.samples.iter()
+                            .map(|x| json!([x.angle_deg, x.distance_mm, x.quality]))
+                            .collect::<Vec<_>>(),
+                    })).collect::<Vec<_>>(),
+                    "skipped_bytes": decoded.stats.skipped_bytes,
+                    "resyncs": decoded.stats.resyncs,
+                    "checksum_errors": decoded.stats.checksum_errors,
+                    "implausible_records": decoded.stats.implausible_records,
+                    "undecoded_records": decoded.stats.undecoded_records,
+                    "samples": decoded.stats.samples,
+                }))?;
+            } else {
+                println!(
+                    "{}: {} bytes, {} revolutions, {} samples",
+                    input.display(),
+                    bytes.len(),
+                    decoded.scans.len(),
+                    decoded.stats.samples
+                );
+                for (i, s) in decoded.scans.iter().enumerate() {
+                    let valid = s.samples.iter().filter(|x| x.distance_mm > 0.0).count();
+                    println!("  scan {i}: {} samples, {valid} returns", s.samples.len());
+                }
+                println!(
+                    "skipped {} bytes, {} resyncs, {} checksum errors, {} implausible records",
+                    decoded.stats.skipped_bytes,
+                    decoded.stats.resyncs,
+                    decoded.stats.checksum_errors,
+                    decoded.stats.implausible_records
+                );
+            }
+        }
+        LidarCommand::Emulate {
+            link,
+            model,
+            rig,
+            lidar,
+            serial,
+            seed,
+            duration,
+            junk_rate,
+            drop_rate,
+            stall_every,
+            stall_for,
+            hangup_every,
+            down_for,
+        } => {
+            let mut config = EmulatorConfig::new(&link, model);
+            if let (Some(rig), Some(name)) = (rig, lidar) {
+                let rig = Rig::load(&rig)?;
+                let spec = rig
+                    .lidars
+                    .iter()
+                    .find(|l| l.name == name)
+                    .with_context(|| format!("the rig has no LiDAR named `{name}`"))?;
+                config.model = spec.model;
+                config.world_from_lidar = spec.base_from_lidar.to_pose()?;
+            }
+            if let Some(s) = serial {
+                config.serial = parse_serial(&s)?;
+            }
+            config.seed = seed;
+            config.faults = Faults {
+                junk_rate,
+                drop_rate,
+                stall_every_s: stall_every,
+                stall_for_s: stall_for,
+                hangup_every_s: hangup_every,
+                down_for_s: down_for,
+            };
+            let stop = interrupted();
+            let handle = rplidar_emulator::spawn(config)
+                .with_context(|| format!("creating the pseudo-terminal at {}", link.display()))?;
+            eprintln!(
+                "emulating an RPLiDAR {} at {} (Ctrl-C to stop)",
+                model.name(),
+                link.display()
+            );
+            let start = Instant::now();
+            while !stop.load(Ordering::SeqCst)
+                && duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
+            {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let stats = handle.stop();
+            eprintln!(
+                "served {} requests, sent {} samples, {} junk bytes, {} dropped, {} hang-ups",
+                stats.requests,
+                stats.samples_sent,
+                stats.junk_bytes,
+                stats.dropped_bytes,
+                stats.hangups
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,4 @@
+//! Subcommands of the `lidarcam` binary beyond calibration, one file each.
+
+pub mod lidar;
+pub mod log;

@@ -1,0 +1,641 @@
+//! An RPLiDAR on a pseudo-terminal: answers every request the driver and Slamtec's SDK send
+//! (reference section 1.9), and streams standard, express or dense scans of a simulated room at
+//! the model's rate. Faults for tests: junk bytes, dropped bytes, stalls, and hang-ups after
+//! which the device comes back at the same path.
+//!
+//! The emulator runs on its own thread; [`spawn`] returns once the link exists.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serialport::{SerialPort, TTYPort};
+
+use crate::geometry::Pose3;
+use crate::lidar2d::{LidarModel, ModelSpec};
+use crate::rplidar::encode::{encode_dense_capsule, encode_express_capsule, encode_node};
+use crate::rplidar::protocol::{
+    ConfReply, Descriptor, DeviceInfo, Health, Request, RequestDecoder, SampleRate, ans, cmd, conf,
+};
+use crate::sim::Scene;
+use crate::sim::lidar::simulate_scan;
+
+/// Faults to inject, for tests of the driver's resilience.
+#[derive(Debug, Clone, Default)]
+pub struct Faults {
+    /// Probability per written piece of scan data that a burst of 1-16 junk bytes goes first.
+    pub junk_rate: f64,
+    /// Probability that any one byte of scan data is dropped.
+    pub drop_rate: f64,
+    /// Every this many seconds of scanning, send nothing for `stall_for_s`.
+    pub stall_every_s: Option<f64>,
+    pub stall_for_s: f64,
+    /// Every this many seconds, close the pseudo-terminal and remove the link; recreate both
+    /// after `down_for_s`.
+    pub hangup_every_s: Option<f64>,
+    pub down_for_s: f64,
+}
+
+/// One scan mode the emulator offers.
+#[derive(Debug, Clone)]
+struct EmulatedMode {
+    name: &'static str,
+    answer_type: u8,
+    samples_per_s: f64,
+}
+
+/// What the emulator is.
+#[derive(Debug, Clone)]
+pub struct EmulatorConfig {
+    pub link: PathBuf,
+    pub model: LidarModel,
+    pub serial: [u8; 16],
+    /// The room it sees and where it stands in it.
+    pub scene: Scene,
+    pub world_from_lidar: Pose3,
+    pub seed: u64,
+    pub faults: Faults,
+}
+
+impl EmulatorConfig {
+    /// A device of `model` in the simulator's room, 0.2 m above the floor at the origin.
+    pub fn new(link: impl Into<PathBuf>, model: LidarModel) -> Self {
+        let mut serial = [0u8; 16];
+        serial[..4].copy_from_slice(b"EMU0");
+        serial[4] = model as u8;
+        EmulatorConfig {
+            link: link.into(),
+            model,
+            serial,
+            scene: Scene::room(),
+            world_from_lidar: Pose3::translation(0.0, 0.0, 0.2),
+            seed: 1,
+            faults: Faults::default(),
+        }
+    }
+}
+
+/// Counts of what the emulator did, shared with its handle.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct EmulatorStats {
+    pub requests: u64,
+    /// Request names in the order received (the first 256).
+    pub request_log: Vec<String>,
+    pub samples_sent: u64,
+    pub junk_bytes: u64,
+    pub dropped_bytes: u64,
+    pub hangups: u64,
+    pub stalls: u64,
+    /// Whether the motor is spinning (as the last motor command left it).
+    pub motor_on: bool,
+}
+
+/// A running emulator. Dropping it stops the thread and removes the link.
+pub struct EmulatorHandle {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+    stats: Arc<Mutex<EmulatorStats>>,
+    link: PathBuf,
+}
+
+impl EmulatorHandle {
+    pub fn link(&self) -> &Path {
+        &self.link
+    }
+
+    pub fn stats(&self) -> EmulatorStats {
+        self.stats.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// Stops the emulator and waits for its thread.
+    pub fn stop(mut self) -> EmulatorStats {
+        self.shutdown();
+        self.stats()
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for EmulatorHandle {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// Model identity: GET_INFO model byte, firmware, hardware, modes, typical mode.
+fn identity(model: LidarModel, spec: &ModelSpec) -> (u8, (u8, u8), u8, Vec<EmulatedMode>, u16) {
+    let sps = 360.0 * spec.scan_rate_hz / spec.angular_step_deg;
+    let standard = EmulatedMode {
+        name: "Standard",
+        answer_type: ans::MEASUREMENT,
+        samples_per_s: sps,
+    };
+    match model {
+        LidarModel::S1 => (
+            0x61,
+            (1, 2),
+            18,
+            vec![
+                standard,
+                EmulatedMode {
+                    name: "DenseBoost",
+                    answer_type: ans::DENSE_CAPSULED,
+                    samples_per_s: sps,
+                },
+            ],
+            1,
+        ),
+        _ => {
+            let (byte, fw, hw) = match model {
+                LidarModel::A1 => (0x18, (1, 29), 7),
+                LidarModel::A2 => (0x28, (1, 27), 5),
+                _ => (0x31, (1, 29), 6),
+            };
+            let express = EmulatedMode {
+                name: "Express",
+                answer_type: ans::CAPSULED,
+                samples_per_s: 2.0 * sps,
+            };
+            (byte, fw, hw, vec![standard, express], 1)
+        }
+    }
+}
+
+/// Starts an emulator; returns once the link points at its pseudo-terminal.
+pub fn spawn(config: EmulatorConfig) -> std::io::Result<EmulatorHandle> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let stats = Arc::new(Mutex::new(EmulatorStats::default()));
+    let pty = Pty::open(&config.link)?;
+    let link = config.link.clone();
+    let thread = {
+        let stop = stop.clone();
+        let stats = stats.clone();
+        std::thread::Builder::new()
+            .name(format!("rplidar-emulator {}", link.display()))
+            .spawn(move || {
+                let mut emu = Emulator::new(config, stats);
+                emu.run(pty, &stop);
+            })?
+    };
+    Ok(EmulatorHandle {
+        stop,
+        thread: Some(thread),
+        stats,
+        link,
+    })
+}
+
+/// A pseudo-terminal with a symlink to its slave side. The emulator keeps its own slave handle
+/// open so the master does not see a hang-up before a client connects.
+struct Pty {
+    master: TTYPort,
+    _slave: TTYPort,
+    link: PathBuf,
+}
+
+impl Pty {
+    fn open(link: &Path) -> std::io::Result<Pty> {
+        let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
+        master
+            .set_timeout(Duration::from_millis(5))
+            .map_err(std::io::Error::other)?;
+        let name = slave
+            .name()
+            .ok_or_else(|| std::io::Error::other("pseudo-terminal without a name"))?;
+        let _ = std::fs::remove_file(link);
+        std::os::unix::fs::symlink(&name, link)?;
+        Ok(Pty {
+            master,
+            _slave: slave,
+            link: link.to_path_buf(),
+        })
+    }
+}
+
+impl Drop for Pty {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.link);
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Streaming {
+    Idle,
+    Standard,
+    Express { new_scan: bool },
+    Dense { new_scan: bool },
+}
+
+struct Emulator {
+    config: EmulatorConfig,
+    spec: ModelSpec,
+    info: DeviceInfo,
+    modes: Vec<EmulatedMode>,
+    typical: u16,
+    rng: ChaCha8Rng,
+    requests: RequestDecoder,
+    stats: Arc<Mutex<EmulatorStats>>,
+    streaming: Streaming,
+    samples_per_s: f64,
+    stream_start: Instant,
+    emitted: u64,
+    /// Samples of the revolution being sent: (clockwise Q6 angle, distance mm, quality).
+    revolution: Vec<(u16, u16, u8)>,
+    rev_pos: usize,
+    /// Samples waiting to fill a capsule.
+    capsule_queue: Vec<(u16, u16, u8)>,
+    sim_time: f64,
+}
+
+impl Emulator {
+    fn new(config: EmulatorConfig, stats: Arc<Mutex<EmulatorStats>>) -> Self {
+        let spec = config.model.spec();
+        let (model, fw, hardware, modes, typical) = identity(config.model, &spec);
+        let info = DeviceInfo {
+            model,
+            firmware_major: fw.0,
+            firmware_minor: fw.1,
+            hardware,
+            serial: config.serial,
+        };
+        let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Emulator {
+            config,
+            spec,
+            info,
+            modes,
+            typical,
+            rng,
+            requests: RequestDecoder::new(),
+            stats,
+            streaming: Streaming::Idle,
+            samples_per_s: 0.0,
+            stream_start: Instant::now(),
+            emitted: 0,
+            revolution: Vec::new(),
+            rev_pos: 0,
+            capsule_queue: Vec::new(),
+            sim_time: 0.0,
+        }
+    }
+
+    fn with_stats(&self, f: impl FnOnce(&mut EmulatorStats)) {
+        if let Ok(mut s) = self.stats.lock() {
+            f(&mut s);
+        }
+    }
+
+    fn run(&mut self, first: Pty, stop: &AtomicBool) {
+        let mut pty = Some(first);
+        let started = Instant::now();
+        let mut next_hangup = self
+            .config
+            .faults
+            .hangup_every_s
+            .map(Duration::from_secs_f64);
+        let mut next_stall = self.config.faults.stall_every_s;
+        let mut stall_until: Option<Instant> = None;
+        let mut buf = [0u8; 512];
+        while !stop.load(Ordering::SeqCst) {
+            if let Some(at) = next_hangup
+                && started.elapsed() >= at
+            {
+                // Hang up: the device vanishes (its path too) and comes back later.
+                drop(pty.take());
+                self.streaming = Streaming::Idle;
+                self.with_stats(|s| s.hangups += 1);
+                let down = Duration::from_secs_f64(self.config.faults.down_for_s);
+                let back = Instant::now() + down;
+                while Instant::now() < back && !stop.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                match Pty::open(&self.config.link) {
+                    Ok(p) => pty = Some(p),
+                    Err(e) => {
+                        ::log::error!(
+                            "emulator: cannot reopen {}: {e}",
+                            self.config.link.display()
+                        );
+                        return;
+                    }
+                }
+                self.requests = RequestDecoder::new();
+                next_hangup = self
+                    .config
+                    .faults
+                    .hangup_every_s
+                    .map(|every| started.elapsed() + Duration::from_secs_f64(every));
+                continue;
+            }
+            let Some(p) = pty.as_mut() else { return };
+            match p.master.read(&mut buf) {
+                Ok(n) if n > 0 => {
+                    for req in self.requests.push(&buf[..n]) {
+                        let reply = self.answer(&req);
+                        if !reply.is_empty() {
+                            let _ = write_all(&mut p.master, &reply);
+                        }
+                    }
+                }
+                _ => {}
+            }
+            if self.streaming == Streaming::Idle {
+                continue;
+            }
+            let scan_elapsed = self.stream_start.elapsed().as_secs_f64();
+            if let Some(every) = next_stall
+                && scan_elapsed >= every
+            {
+                next_stall = Some(every + self.config.faults.stall_every_s.unwrap_or(f64::MAX));
+                stall_until =
+                    Some(Instant::now() + Duration::from_secs_f64(self.config.faults.stall_for_s));
+                self.with_stats(|s| s.stalls += 1);
+            }
+            let due = (scan_elapsed * self.samples_per_s) as u64;
+            let count = due.saturating_sub(self.emitted).min(20_000) as usize;
+            if count == 0 {
+                continue;
+            }
+            let bytes = self.stream_bytes(count);
+            self.emitted += count as u64;
+            if let Some(until) = stall_until {
+                if Instant::now() < until {
+                    continue; // a stalled device: these samples are never sent
+                }
+                stall_until = None;
+            }
+            let bytes = self.apply_faults(bytes);
+            let _ = write_all(&mut p.master, &bytes);
+        }
+    }
+
+    /// Replies to one request (empty for requests without a reply).
+    fn answer(&mut self, req: &Request) -> Vec<u8> {
+        self.with_stats(|s| {
+            s.requests += 1;
+            if s.request_log.len() < 256 {
+                s.request_log.push(req.name().to_string());
+            }
+        });
+        let single = |t: u8, payload: &[u8]| {
+            let mut out = Descriptor::single(t, payload.len() as u32)
+                .encode()
+                .to_vec();
+            out.extend_from_slice(payload);
+            out
+        };
+        match req.command {
+            cmd::GET_INFO => single(ans::DEVINFO, &self.info.encode()),
+            cmd::GET_HEALTH => single(
+                ans::DEVHEALTH,
+                &Health {
+                    status: 0,
+                    error_code: 0,
+                }
+                .encode(),
+            ),
+            cmd::GET_SAMPLERATE => {
+                let us = |sps: f64| (1e6 / sps).round() as u16;
+                let rate = SampleRate {
+                    standard_us: us(self.modes[0].samples_per_s),
+                    express_us: us(self.modes[1].samples_per_s),
+                };
+                single(ans::SAMPLE_RATE, &rate.encode())
+            }
+            cmd::GET_LIDAR_CONF => {
+                let Some(t) = req.payload_u32(0) else {
+                    return Vec::new();
+                };
+                let data = self.conf_data(t, req.payload_u16(4));
+                single(ans::GET_LIDAR_CONF, &ConfReply::encode(t, &data))
+            }
+            cmd::GET_ACC_BOARD_FLAG => {
+                let flag: u32 = if matches!(self.config.model, LidarModel::A2 | LidarModel::A3) {
+                    1
+                } else {
+                    0
+                };
+                single(ans::ACC_BOARD_FLAG, &flag.to_le_bytes())
+            }
+            cmd::SET_MOTOR_PWM | cmd::HQ_MOTOR_SPEED_CTRL => {
+                let on = req.payload_u16(0).is_some_and(|v| v > 0);
+                self.with_stats(|s| s.motor_on = on);
+                Vec::new()
+            }
+            cmd::STOP => {
+                self.streaming = Streaming::Idle;
+                Vec::new()
+            }
+            cmd::RESET => {
+                self.streaming = Streaming::Idle;
+                // A-series print a banner as they reboot: junk the host must survive.
+                format!(
+                    "RP LIDAR System.\r\nFirmware Ver {}.{:02} - rc0, HW Ver {}\r\nModel: {:02X}\r\n",
+                    self.info.firmware_major, self.info.firmware_minor, self.info.hardware, self.info.model
+                )
+                .into_bytes()
+            }
+            cmd::SCAN | cmd::FORCE_SCAN => self.start(Streaming::Standard, 0),
+            cmd::EXPRESS_SCAN => {
+                let id = req.payload.first().copied().unwrap_or(0) as usize;
+                // Mode 0 in an EXPRESS_SCAN is the legacy express request.
+                let mode = if id == 0 { 1 } else { id };
+                match self.modes.get(mode).map(|m| m.answer_type) {
+                    Some(ans::CAPSULED) => self.start(Streaming::Express { new_scan: true }, mode),
+                    Some(ans::DENSE_CAPSULED) => {
+                        self.start(Streaming::Dense { new_scan: true }, mode)
+                    }
+                    Some(_) => self.start(Streaming::Standard, 0),
+                    None => Vec::new(),
+                }
+            }
+            _ => Vec::new(),
+        }
+    }
+
+    fn conf_data(&self, t: u32, mode: Option<u16>) -> Vec<u8> {
+        let m = mode.and_then(|m| self.modes.get(m as usize));
+        let q8 = |v: f64| ((v * 256.0).round() as u32).to_le_bytes().to_vec();
+        match (t, m) {
+            (conf::SCAN_MODE_COUNT, _) => (self.modes.len() as u16).to_le_bytes().to_vec(),
+            (conf::SCAN_MODE_TYPICAL, _) => self.typical.to_le_bytes().to_vec(),
+            (conf::SCAN_MODE_US_PER_SAMPLE, Some(m)) => q8(1e6 / m.samples_per_s),
+            (conf::SCAN_MODE_MAX_DISTANCE, Some(_)) => q8(self.spec.range_max_m),
+            (conf::SCAN_MODE_ANS_TYPE, Some(m)) => vec![m.answer_type],
+            (conf::SCAN_MODE_NAME, Some(m)) => {
+                let mut v = m.name.as_bytes().to_vec();
+                v.push(0);
+                v
+            }
+            (conf::DESIRED_ROT_FREQ, _) => {
+                let rpm = (self.spec.scan_rate_hz * 60.0).round() as u16;
+                let mut v = rpm.to_le_bytes().to_vec();
+                v.extend_from_slice(&660u16.to_le_bytes());
+                v
+            }
+            (conf::MIN_ROT_FREQ, _) => 300u16.to_le_bytes().to_vec(),
+            (conf::MAX_ROT_FREQ, _) => 900u16.to_le_bytes().to_vec(),
+            _ => Vec::new(),
+        }
+    }
+
+    fn start(&mut self, streaming: Streaming, mode: usize) -> Vec<u8> {
+        self.streaming = streaming;
+        self.samples_per_s = self.modes[mode].samples_per_s;
+        self.stream_start = Instant::now();
+        self.emitted = 0;
+        self.revolution.clear();
+        self.rev_pos = 0;
+        self.capsule_queue.clear();
+        let d = match streaming {
+            Streaming::Standard => Descriptor::looping(ans::MEASUREMENT, 5),
+            Streaming::Express { .. } => Descriptor::looping(ans::CAPSULED, 84),
+            Streaming::Dense { .. } => Descriptor::looping(ans::DENSE_CAPSULED, 84),
+            Streaming::Idle => return Vec::new(),
+        };
+        d.encode().to_vec()
+    }
+
+    /// Simulates the next revolution at the current sample rate, in device order: clockwise
+    /// from just past 0 degrees.
+    fn next_revolution(&mut self) {
+        let mut spec = self.spec;
+        spec.angular_step_deg = 360.0 * spec.scan_rate_hz / self.samples_per_s;
+        let noise = spec.typical_noise;
+        let scan = simulate_scan(
+            &self.config.scene,
+            &spec,
+            &noise,
+            &self.config.world_from_lidar,
+            self.sim_time,
+            &mut self.rng,
+        );
+        self.sim_time += scan.time_increment * scan.ranges.len() as f64;
+        // A-series standard nodes report qualities up to 15 (reference section 1.5).
+        let quality_scale = if matches!(self.config.model, LidarModel::S1) {
+            1.0
+        } else {
+            15.0 / 47.0
+        };
+        self.revolution = (0..scan.ranges.len())
+            .rev()
+            .map(|i| {
+                let clockwise =
+                    (std::f64::consts::PI - scan.angle(i)).rem_euclid(std::f64::consts::TAU);
+                let q6 = ((clockwise.to_degrees() * 64.0).round() as u32 % (360 * 64)) as u16;
+                let mm = (scan.ranges[i] as f64 * 1000.0).round().clamp(0.0, 16000.0) as u16;
+                let q = (scan.intensities[i] as f64 * quality_scale)
+                    .round()
+                    .clamp(0.0, 63.0) as u8;
+                (q6, mm, q)
+            })
+            .collect();
+        self.revolution.sort_by_key(|s| s.0);
+        self.rev_pos = 0;
+    }
+
+    fn next_sample(&mut self) -> ((u16, u16, u8), bool) {
+        if self.rev_pos >= self.revolution.len() {
+            self.next_revolution();
+        }
+        let s = self.revolution[self.rev_pos];
+        let first = self.rev_pos == 0;
+        self.rev_pos += 1;
+        (s, first)
+    }
+
+    fn stream_bytes(&mut self, count: usize) -> Vec<u8> {
+        let mut out = Vec::with_capacity(count * 5);
+        let per_capsule = match self.streaming {
+            Streaming::Express { .. } => 32,
+            Streaming::Dense { .. } => 40,
+            _ => 0,
+        };
+        for _ in 0..count {
+            let (s, first) = self.next_sample();
+            if per_capsule == 0 {
+                out.extend(encode_node(s.0, s.1 * 4, s.2, first));
+                continue;
+            }
+            self.capsule_queue.push(s);
+            if self.capsule_queue.len() == per_capsule {
+                let start = self.capsule_queue[0].0;
+                match &mut self.streaming {
+                    Streaming::Express { new_scan } => {
+                        let samples: [(u16, u8); 32] =
+                            std::array::from_fn(|i| (self.capsule_queue[i].1, 0));
+                        out.extend(encode_express_capsule(start, *new_scan, &samples));
+                        *new_scan = false;
+                    }
+                    Streaming::Dense { new_scan } => {
+                        let d: [u16; 40] = std::array::from_fn(|i| self.capsule_queue[i].1);
+                        out.extend(encode_dense_capsule(start, *new_scan, &d));
+                        *new_scan = false;
+                    }
+                    _ => {}
+                }
+                self.capsule_queue.clear();
+            }
+        }
+        self.with_stats(|st| st.samples_sent += count as u64);
+        out
+    }
+
+    fn apply_faults(&mut self, bytes: Vec<u8>) -> Vec<u8> {
+        let f = &self.config.faults;
+        if f.junk_rate <= 0.0 && f.drop_rate <= 0.0 {
+            return bytes;
+        }
+        let (junk_rate, drop_rate) = (f.junk_rate, f.drop_rate);
+        let mut out = Vec::with_capacity(bytes.len() + 16);
+        let mut junk = 0u64;
+        if self.rng.random::<f64>() < junk_rate {
+            let at = self.rng.random_range(0..=bytes.len());
+            out.extend_from_slice(&bytes[..at]);
+            let n = self.rng.random_range(1..=16);
+            for _ in 0..n {
+                out.push(self.rng.random());
+            }
+            junk = n as u64;
+            out.extend_from_slice(&bytes[at..]);
+        } else {
+            out = bytes;
+        }
+        let mut dropped = 0u64;
+        if drop_rate > 0.0 {
+            let before = out.len();
+            let rng = &mut self.rng;
+            out.retain(|_| rng.random::<f64>() >= drop_rate);
+            dropped = (before - out.len()) as u64;
+        }
+        self.with_stats(|s| {
+            s.junk_bytes += junk;
+            s.dropped_bytes += dropped;
+        });
+        out
+    }
+}
+
+/// Writes everything, giving up (the data is lost, as on a real line nobody reads) after a
+/// few timeouts.
+fn write_all(port: &mut TTYPort, mut bytes: &[u8]) -> std::io::Result<()> {
+    let mut timeouts = 0;
+    while !bytes.is_empty() {
+        match port.write(bytes) {
+            Ok(n) => bytes = &bytes[n..],
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut && timeouts < 20 => timeouts += 1,
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,572 @@
+//! MCAP logs with ROS 2 conventions: the writer the recorder and the simulator use, and a
+//! streaming reader that survives files cut short or damaged in the middle.
+//!
+//! Conventions (as rosbag2's MCAP storage plugin writes them, so Foxglove and `ros2 bag`
+//! open our logs as they are): header profile `ros2`; schemas named `pkg/msg/Type` with
+//! encoding `ros2msg` and the full `.msg` text with its dependencies; channels with message
+//! encoding `cdr` and an `offered_qos_profiles` metadata entry (transient local for
+//! `/tf_static`); log and publish times in nanoseconds since the Unix epoch.
+//!
+//! The reader walks records itself (with `mcap`'s record parser and chunk reader) rather than
+//! using `mcap::MessageStream`, because that one stops at the first damaged record: here a bad
+//! chunk is reported with its byte offset and skipped, and reading resumes at the next record
+//! that parses.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mcap::records::{MessageHeader, Record, op};
+
+use crate::log::msgs::RosMessage;
+
+/// Chunks close after this many bytes or [`LogWriter::flush_interval`], whichever first.
+const CHUNK_BYTES: u64 = 1 << 20;
+/// Records larger than this are taken for corruption, not read into memory.
+const MAX_RECORD_BYTES: u64 = 1 << 30;
+
+/// QoS rosbag2 records for ordinary sensor topics: reliable, volatile, keep last 10.
+const QOS_DEFAULT: &str = "- history: 1\n  depth: 10\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n  avoid_ros_namespace_conventions: false\n";
+/// QoS for `/tf_static`: transient local, so late subscribers get the rig on replay.
+const QOS_LATCHED: &str = "- history: 1\n  depth: 1\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n  avoid_ros_namespace_conventions: false\n";
+
+/// Errors of the log layer, with the file and byte offset where they apply.
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Mcap {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
+    #[error("{path}: not an MCAP file or ROS 1 bag (starts with {start:02X?})")]
+    UnknownFormat { path: PathBuf, start: Vec<u8> },
+    #[error("{path}: {message}")]
+    Bag { path: PathBuf, message: String },
+}
+
+/// A `File` shared between the MCAP writer and us, so each finished chunk can be synced to
+/// disk (a power cut then loses at most the chunk being written).
+struct SharedFile(Arc<File>);
+
+impl Write for SharedFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        (&*self.0).write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        (&*self.0).flush()
+    }
+}
+
+impl Seek for SharedFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        (&*self.0).seek(pos)
+    }
+}
+
+/// Writes an MCAP log, closing (and syncing) a chunk at least every `flush_interval`, so a
+/// killed recorder leaves a file whose every complete chunk reads back.
+pub struct LogWriter {
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<SharedFile>>>,
+    file: Arc<File>,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, u16>,
+    sequences: HashMap<u16, u32>,
+    last_flush: Instant,
+    pub flush_interval: Duration,
+    /// Sync each finished chunk to disk (`fdatasync`), for power cuts.
+    pub sync_chunks: bool,
+    messages: u64,
+}
+
+impl LogWriter {
+    pub fn create(path: &Path) -> Result<LogWriter, LogError> {
+        let io = |source| LogError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = Arc::new(File::create(path).map_err(io)?);
+        let sink = BufWriter::with_capacity(1 << 16, SharedFile(file.clone()));
+        let writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(concat!("lidarcam ", env!("CARGO_PKG_VERSION")))
+            .chunk_size(Some(CHUNK_BYTES))
+            .create(sink)
+            .map_err(|source| LogError::Mcap {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(LogWriter {
+            path: path.to_path_buf(),
+            writer: Some(writer),
+            file,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            sequences: HashMap::new(),
+            last_flush: Instant::now(),
+            flush_interval: Duration::from_secs(1),
+            sync_chunks: true,
+            messages: 0,
+        })
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> LogError {
+        LogError::Mcap {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    fn writer(&mut self) -> &mut mcap::Writer<BufWriter<SharedFile>> {
+        self.writer.as_mut().expect("writer used after finish")
+    }
+
+    /// The channel for `topic` carrying `M`, added on first use.
+    fn channel<M: RosMessage>(&mut self, topic: &str) -> Result<u16, LogError> {
+        if let Some(&id) = self.channels.get(topic) {
+            return Ok(id);
+        }
+        let schema = match self.schemas.get(M::ROS2_TYPE) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .writer()
+                    .add_schema(M::ROS2_TYPE, "ros2msg", M::ros2_definition().as_bytes())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(M::ROS2_TYPE, id);
+                id
+            }
+        };
+        let qos = if topic == "/tf_static" {
+            QOS_LATCHED
+        } else {
+            QOS_DEFAULT
+        };
+        let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos.to_string())]);
+        let id = self
+            .writer()
+            .add_channel(schema, topic, "cdr", &metadata)
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    /// Writes one message, logged at `log_time_ns` (nanoseconds since the Unix epoch).
+    pub fn write<M: RosMessage>(
+        &mut self,
+        topic: &str,
+        log_time_ns: u64,
+        msg: &M,
+    ) -> Result<(), LogError> {
+        let channel_id = self.channel::<M>(topic)?;
+        let seq = self.sequences.entry(channel_id).or_insert(0);
+        *seq += 1;
+        let header = MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
+        let data = msg.to_cdr();
+        self.writer()
+            .write_to_known_channel(&header, &data)
+            .map_err(|e| self.mcap_err(e))?;
+        self.messages += 1;
+        if self.last_flush.elapsed() >= self.flush_interval {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Writes a JSON message (for simulator truth and other non-ROS records) on `topic`.
+    pub fn write_json(
+        &mut self,
+        topic: &str,
+        log_time_ns: u64,
+        value: &serde_json::Value,
+    ) -> Result<(), LogError> {
+        let channel_id = match self.channels.get(topic) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .writer()
+                    .add_channel(0, topic, "json", &BTreeMap::new())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.channels.insert(topic.to_string(), id);
+                id
+            }
+        };
+        let seq = self.sequences.entry(channel_id).or_insert(0);
+        *seq += 1;
+        let header = MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
+        let data = serde_json::to_vec(value).expect("JSON values serialise");
+        self.writer()
+            .write_to_known_channel(&header, &data)
+            .map_err(|e| self.mcap_err(e))?;
+        self.messages += 1;
+        Ok(())
+    }
+
+    /// Finishes the current chunk and pushes it to the disk.
+    pub fn flush(&mut self) -> Result<(), LogError> {
+        self.writer().flush().map_err(|e| self.mcap_err(e))?;
+        if self.sync_chunks {
+            self.file.sync_data().map_err(|source| LogError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+        }
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Writes the summary and footer. A log that never gets here still reads (every complete
+    /// chunk), only without an index.
+    pub fn finish(mut self) -> Result<(), LogError> {
+        let mut w = self.writer.take().expect("finish called once");
+        w.finish().map_err(|e| self.mcap_err(e))?;
+        let mut sink = w.into_inner();
+        sink.flush().map_err(|source| LogError::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        let _ = self.file.sync_all();
+        Ok(())
+    }
+}
+
+/// One message read from a log (MCAP or ROS 1 bag).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogMessage {
+    pub topic: String,
+    /// ROS 2 type name (`sensor_msgs/msg/LaserScan`), also for ROS 1 bags; empty if none.
+    pub type_name: String,
+    /// `cdr` (ROS 2), `ros1`, or `json`.
+    pub encoding: String,
+    pub log_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// Damage found while reading, and what it cost.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Damage {
+    /// Byte offset in the file where the bad record starts.
+    pub offset: u64,
+    pub message: String,
+    /// Bytes skipped before reading could resume (to the end of file if it never did).
+    pub skipped_bytes: u64,
+}
+
+#[derive(Debug, Clone)]
+struct ChannelInfo {
+    topic: String,
+    type_name: String,
+    encoding: String,
+}
+
+/// Streams the messages of an MCAP file in file order, with bounded memory (one chunk at a
+/// time). Damage is recorded in [`McapReader::damage`], never fatal.
+pub struct McapReader {
+    path: PathBuf,
+    file: BufReader<File>,
+    len: u64,
+    pos: u64,
+    schemas: HashMap<u16, (String, String)>,
+    channels: HashMap<u16, ChannelInfo>,
+    pending: VecDeque<LogMessage>,
+    done: bool,
+    damage: Vec<Damage>,
+    /// Messages known to be lost in damaged chunks.
+    pub lost_messages: u64,
+}
+
+impl McapReader {
+    pub fn open(path: &Path) -> Result<McapReader, LogError> {
+        let io = |source| LogError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        let mut file = BufReader::with_capacity(1 << 16, file);
+        let mut magic = [0u8; 8];
+        let got = read_up_to(&mut file, &mut magic).map_err(io)?;
+        if got < 8 || magic != mcap::MAGIC {
+            return Err(LogError::UnknownFormat {
+                path: path.to_path_buf(),
+                start: magic[..got].to_vec(),
+            });
+        }
+        Ok(McapReader {
+            path: path.to_path_buf(),
+            file,
+            len,
+            pos: 8,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            pending: VecDeque::new(),
+            done: false,
+            damage: Vec::new(),
+            lost_messages: 0,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn damage(&self) -> &[Damage] {
+        &self.damage
+    }
+
+    pub fn skipped_bytes(&self) -> u64 {
+        self.damage.iter().map(|d| d.skipped_bytes).sum()
+    }
+
+    /// Reads the record at `at`: (opcode, body), or why not.
+    fn read_record(&mut self, at: u64) -> Result<Option<(u8, Vec<u8>)>, String> {
+        if at >= self.len {
+            return Ok(None);
+        }
+        if self.len - at < 9 {
+            return Err(format!(
+                "record header cut short ({} of 9 bytes)",
+                self.len - at
+            ));
+        }
+        self.file
+            .seek(SeekFrom::Start(at))
+            .map_err(|e| e.to_string())?;
+        let mut head = [0u8; 9];
+        self.file.read_exact(&mut head).map_err(|e| e.to_string())?;
+        let opcode = head[0];
+        let body_len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        let left = self.len - at - 9;
+        if body_len > left {
+            return Err(format!(
+                "record (opcode 0x{opcode:02X}) claims {body_len} bytes, only {left} left: the file is cut short or damaged"
+            ));
+        }
+        if body_len > MAX_RECORD_BYTES {
+            return Err(format!(
+                "record (opcode 0x{opcode:02X}) claims {body_len} bytes"
+            ));
+        }
+        let mut body = vec![0u8; body_len as usize];
+        self.file.read_exact(&mut body).map_err(|e| e.to_string())?;
+        Ok(Some((opcode, body)))
+    }
+
+    /// Interprets one top-level record. `Err` means the record is damaged.
+    fn take_record(&mut self, opcode: u8, body: &[u8]) -> Result<bool, String> {
+        let record = mcap::read::parse_record(opcode, body).map_err(|e| e.to_string())?;
+        match record {
+            Record::Chunk { header, data } => {
+                let has_crc = header.uncompressed_crc != 0;
+                let reader =
+                    mcap::read::ChunkReader::new(header, &data).map_err(|e| e.to_string())?;
+                let mut inner = Vec::new();
+                let mut error = None;
+                for r in reader {
+                    match r {
+                        Ok(r) => inner.push(r.into_owned()),
+                        Err(e) => {
+                            error = Some(e.to_string());
+                            break;
+                        }
+                    }
+                }
+                if let Some(e) = error {
+                    let parsed = inner
+                        .iter()
+                        .filter(|r| matches!(r, Record::Message { .. }))
+                        .count();
+                    if has_crc {
+                        // Some bytes are wrong and we cannot tell which: keep none of it.
+                        self.lost_messages += parsed as u64;
+                        return Err(format!(
+                            "chunk: {e}; its {parsed} readable messages dropped"
+                        ));
+                    }
+                    for r in inner {
+                        self.take_inner(r);
+                    }
+                    return Err(format!("chunk: {e}"));
+                }
+                for r in inner {
+                    self.take_inner(r);
+                }
+                Ok(true)
+            }
+            Record::DataEnd(_) | Record::Footer(_) => Ok(false),
+            other => {
+                self.take_inner(other.into_owned());
+                Ok(true)
+            }
+        }
+    }
+
+    fn take_inner(&mut self, record: Record<'static>) {
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas
+                    .insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(c) => {
+                let type_name = self
+                    .schemas
+                    .get(&c.schema_id)
+                    .map(|s| s.0.clone())
+                    .unwrap_or_default();
+                self.channels.insert(
+                    c.id,
+                    ChannelInfo {
+                        topic: c.topic,
+                        type_name,
+                        encoding: c.message_encoding,
+                    },
+                );
+            }
+            Record::Message { header, data } => match self.channels.get(&header.channel_id) {
+                Some(ch) => self.pending.push_back(LogMessage {
+                    topic: ch.topic.clone(),
+                    type_name: ch.type_name.clone(),
+                    encoding: ch.encoding.clone(),
+                    log_time_ns: header.log_time,
+                    data: data.into_owned(),
+                }),
+                None => self.lost_messages += 1,
+            },
+            _ => {}
+        }
+    }
+
+    /// After damage at `from`: the next offset where a record parses (a chunk, or a schema,
+    /// channel or message record), scanning forward. `None`: none before the end.
+    fn resync(&mut self, from: u64) -> Option<u64> {
+        const CANDIDATES: [u8; 4] = [op::CHUNK, op::SCHEMA, op::CHANNEL, op::MESSAGE];
+        let mut window_start = from;
+        let mut window = vec![0u8; 1 << 16];
+        while window_start + 9 <= self.len {
+            if self.file.seek(SeekFrom::Start(window_start)).is_err() {
+                return None;
+            }
+            let n = read_up_to(&mut self.file, &mut window).ok()?;
+            if n < 9 {
+                return None;
+            }
+            for i in 0..n - 8 {
+                let opcode = window[i];
+                if !CANDIDATES.contains(&opcode) {
+                    continue;
+                }
+                let body_len =
+                    u64::from_le_bytes(window[i + 1..i + 9].try_into().expect("8 bytes"));
+                let at = window_start + i as u64;
+                if body_len == 0 || body_len > self.len - at - 9 || body_len > MAX_RECORD_BYTES {
+                    continue;
+                }
+                let Ok(Some((op, body))) = self.read_record(at) else {
+                    continue;
+                };
+                let Ok(record) = mcap::read::parse_record(op, &body) else {
+                    continue;
+                };
+                let plausible = match &record {
+                    Record::Chunk { header, data } => {
+                        mcap::read::ChunkReader::new(header.clone(), data)
+                            .map(|r| r.into_iter().all(|x| x.is_ok()))
+                            .unwrap_or(false)
+                    }
+                    Record::Message { header, .. } => {
+                        self.channels.contains_key(&header.channel_id)
+                    }
+                    Record::Schema { header, .. } => header.id != 0 && !header.name.is_empty(),
+                    Record::Channel(c) => !c.topic.is_empty(),
+                    _ => false,
+                };
+                if plausible {
+                    return Some(at);
+                }
+            }
+            window_start += (n - 8) as u64;
+        }
+        None
+    }
+
+    /// The next message, or `None` at the end (damage is recorded, not returned).
+    pub fn next_message(&mut self) -> Option<LogMessage> {
+        loop {
+            if let Some(m) = self.pending.pop_front() {
+                return Some(m);
+            }
+            if self.done {
+                return None;
+            }
+            let at = self.pos;
+            let outcome = self.read_record(at).and_then(|r| match r {
+                None => Ok(None),
+                Some((opcode, body)) => {
+                    let next = at + 9 + body.len() as u64;
+                    self.take_record(opcode, &body)
+                        .map(|more| Some((more, next)))
+                }
+            });
+            match outcome {
+                Ok(None) | Ok(Some((false, _))) => self.done = true,
+                Ok(Some((true, next))) => self.pos = next,
+                Err(message) => {
+                    let resume = self.resync(at + 1);
+                    let skipped = resume.unwrap_or(self.len) - at;
+                    self.damage.push(Damage {
+                        offset: at,
+                        message,
+                        skipped_bytes: skipped,
+                    });
+                    match resume {
+                        Some(r) => self.pos = r,
+                        None => self.done = true,
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Iterator for McapReader {
+    type Item = LogMessage;
+    fn next(&mut self) -> Option<LogMessage> {
+        self.next_message()
+    }
+}
+
+/// `read` until `buf` is full or the end of the file.
+fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match r.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
+}

@@ -1,0 +1,418 @@
+//! The RPLiDAR driver against the emulator over pseudo-terminals: identity, modes, scans that
+//! match the simulated room, junk, stalls, hang-ups, captures.
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, EmulatorHandle, Faults};
+use lidarcam::devices::{DriverError, Rplidar, RplidarConfig};
+use lidarcam::lidar2d::{LaserScan, LidarModel};
+use lidarcam::rplidar::protocol::{self, Descriptor, ans, cmd, conf};
+use nalgebra::{Point3, Vector3};
+use serialport::SerialPort;
+
+use crate::common::{lidarcam, link_path};
+
+fn emulator(name: &str, model: LidarModel, faults: Faults) -> (EmulatorHandle, EmulatorConfig) {
+    let mut config = EmulatorConfig::new(link_path(name), model);
+    config.faults = faults;
+    let handle = rplidar_emulator::spawn(config.clone()).unwrap();
+    (handle, config)
+}
+
+fn connect(config: &EmulatorConfig) -> Rplidar {
+    let mut c = RplidarConfig::new(config.link.to_str().unwrap(), 115_200);
+    c.reconnect_timeout = Duration::from_secs(10);
+    Rplidar::connect(c).unwrap()
+}
+
+/// Fraction of valid rays whose range is within 5 cm of the noiseless range in the emulator's
+/// room along the ray's ROS angle, and the median absolute error (metres).
+fn agreement_with_room(scan: &LaserScan, config: &EmulatorConfig) -> (f64, f64) {
+    let origin: Point3<f64> = config.world_from_lidar.translation.vector.into();
+    let mut errors = Vec::new();
+    for i in 0..scan.ranges.len() {
+        if !scan.is_valid(i) {
+            continue;
+        }
+        let a = scan.angle(i);
+        let dir = config.world_from_lidar.rotation * Vector3::new(a.cos(), a.sin(), 0.0);
+        if let Some(hit) = config.scene.cast(&origin, &dir) {
+            errors.push((scan.ranges[i] as f64 - hit.distance).abs());
+        }
+    }
+    assert!(errors.len() > scan.ranges.len() / 2, "too few returns");
+    let close = errors.iter().filter(|&&e| e < 0.05).count() as f64 / errors.len() as f64;
+    errors.sort_by(f64::total_cmp);
+    (close, errors[errors.len() / 2])
+}
+
+/// Reads `count` scans and checks them against the room. A revolution whose first or last
+/// samples were lost on the line is shorter: `min_share` of the expected rays is accepted.
+fn check_scans(
+    lidar: &mut Rplidar,
+    config: &EmulatorConfig,
+    count: usize,
+    expected_rays: f64,
+    min_share: f64,
+) {
+    for _ in 0..count {
+        let scan = lidar.next_scan().unwrap();
+        let n = scan.ranges.len() as f64;
+        assert!(
+            n > min_share * expected_rays && n < 1.1 * expected_rays,
+            "{n} rays, expected about {expected_rays}"
+        );
+        assert!(scan.angle_increment > 0.0, "counter-clockwise");
+        assert!(scan.time_increment < 0.0, "ranges[0] is the last measured");
+        let (close, median) = agreement_with_room(&scan, config);
+        assert!(close > 0.9, "{close:.3} of the rays agree with the room");
+        assert!(median < 0.01, "median error {median:.4} m");
+    }
+}
+
+#[test]
+fn identity_health_and_scan_modes() {
+    for (model, name, motor_cmd) in [
+        (LidarModel::A1, "A1M8", None),
+        (LidarModel::A2, "A2M8", Some("SET_MOTOR_PWM")),
+        (LidarModel::S1, "S1", Some("HQ_MOTOR_SPEED_CTRL")),
+    ] {
+        let (emu, config) = emulator(&format!("ident-{name}"), model, Faults::default());
+        let mut lidar = connect(&config);
+        assert_eq!(lidar.info().model_name(), name);
+        assert_eq!(lidar.info().serial, config.serial);
+        assert_eq!(lidar.health().unwrap().status, 0);
+        let (modes, typical) = lidar.scan_modes().unwrap();
+        assert_eq!(modes.len(), 2);
+        assert_eq!(modes[0].name, "Standard");
+        assert_eq!(modes[0].answer_type, ans::MEASUREMENT);
+        let spec = model.spec();
+        let sps = 360.0 * spec.scan_rate_hz / spec.angular_step_deg;
+        assert!((modes[0].us_per_sample - 1e6 / sps).abs() < 0.01);
+        assert_eq!(modes[0].max_distance_m, spec.range_max_m);
+        assert_eq!(typical, 1);
+        lidar.set_motor(true).unwrap();
+        lidar.set_motor(false).unwrap();
+        drop(lidar);
+        let stats = emu.stop();
+        if let Some(m) = motor_cmd {
+            assert!(
+                stats.request_log.iter().any(|r| r == m),
+                "{:?}",
+                stats.request_log
+            );
+        }
+    }
+}
+
+#[test]
+fn standard_express_and_dense_scans_see_the_simulated_room() {
+    for (model, mode, factor) in [
+        (LidarModel::A1, "Standard", 1.0),
+        (LidarModel::A1, "Express", 2.0),
+        (LidarModel::S1, "DenseBoost", 1.0),
+    ] {
+        let (_emu, config) = emulator(&format!("scan-{mode}"), model, Faults::default());
+        let mut lidar = connect(&config);
+        let m = lidar.choose_mode(Some(mode)).unwrap();
+        lidar.start_scan(&m).unwrap();
+        let spec = model.spec();
+        check_scans(
+            &mut lidar,
+            &config,
+            3,
+            factor * 360.0 / spec.angular_step_deg,
+            0.9,
+        );
+        let stats = lidar.stats();
+        assert_eq!(stats.decode.skipped_bytes, 0, "{stats:?}");
+        assert_eq!(stats.decode.checksum_errors, 0);
+    }
+}
+
+#[test]
+fn the_typical_mode_is_chosen_when_decodable() {
+    let (_emu, config) = emulator("typical", LidarModel::A1, Faults::default());
+    let mut lidar = connect(&config);
+    assert_eq!(lidar.choose_mode(None).unwrap().name, "Express");
+    match lidar.choose_mode(Some("Boost")) {
+        Err(DriverError::NoSuchMode { available, .. }) => assert!(available.contains("Express")),
+        other => panic!("expected NoSuchMode, got {:?}", other.map(|m| m.name)),
+    }
+}
+
+#[test]
+fn junk_and_dropped_bytes_are_resynchronised_and_counted() {
+    let faults = Faults {
+        // About 3 bursts of junk a second, and one byte in 5000 lost.
+        junk_rate: 0.05,
+        drop_rate: 0.0002,
+        ..Faults::default()
+    };
+    for mode in ["Standard", "Express"] {
+        let (emu, config) = emulator(&format!("junk-{mode}"), LidarModel::A1, faults.clone());
+        let mut lidar = connect(&config);
+        let m = lidar.choose_mode(Some(mode)).unwrap();
+        lidar.start_scan(&m).unwrap();
+        let factor = if mode == "Express" { 2.0 } else { 1.0 };
+        check_scans(&mut lidar, &config, 6, factor * 360.0 / 0.99, 0.7);
+        let stats = lidar.stats();
+        let emu_stats = emu.stats();
+        assert!(emu_stats.junk_bytes > 0 && emu_stats.dropped_bytes > 0);
+        assert!(stats.decode.resyncs > 0, "{stats:?}");
+        assert!(stats.decode.skipped_bytes > 0, "{stats:?}");
+    }
+}
+
+#[test]
+fn a_hang_up_is_followed_by_reconnection() {
+    let faults = Faults {
+        hangup_every_s: Some(1.2),
+        down_for_s: 0.7,
+        ..Faults::default()
+    };
+    let (emu, config) = emulator("hangup", LidarModel::A1, faults);
+    let mut lidar = connect(&config);
+    let m = lidar.choose_mode(Some("Standard")).unwrap();
+    lidar.start_scan(&m).unwrap();
+    let start = Instant::now();
+    let mut scans = 0;
+    while start.elapsed() < Duration::from_secs(4) {
+        let scan = lidar.next_scan().unwrap();
+        assert!(scan.ranges.len() > 300);
+        scans += 1;
+    }
+    let stats = lidar.stats();
+    assert!(stats.reconnects >= 1, "{stats:?}");
+    assert!(emu.stats().hangups >= 1);
+    // 4 s at 5.5 Hz less the time down and reconnecting.
+    assert!(scans >= 10, "{scans} scans");
+    check_scans(&mut lidar, &config, 2, 360.0 / 0.99, 0.9);
+}
+
+#[test]
+fn a_stall_restarts_the_scan() {
+    let faults = Faults {
+        stall_every_s: Some(0.8),
+        stall_for_s: 2.6,
+        ..Faults::default()
+    };
+    let (_emu, config) = emulator("stall", LidarModel::A1, faults);
+    let mut lidar = connect(&config);
+    let m = lidar.choose_mode(Some("Standard")).unwrap();
+    lidar.start_scan(&m).unwrap();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(4) {
+        lidar.next_scan().unwrap();
+    }
+    assert!(lidar.stats().restarts >= 1, "{:?}", lidar.stats());
+    check_scans(&mut lidar, &config, 2, 360.0 / 0.99, 0.9);
+}
+
+#[test]
+fn a_different_device_is_refused_by_serial_number() {
+    let (_emu, config) = emulator("serial", LidarModel::A1, Faults::default());
+    let mut c = RplidarConfig::new(config.link.to_str().unwrap(), 115_200);
+    c.expected_serial = Some("00112233445566778899AABBCCDDEEFF".into());
+    match Rplidar::connect(c) {
+        Err(DriverError::WrongDevice { found, .. }) => {
+            assert_eq!(
+                found,
+                lidarcam::rplidar::DeviceInfo::decode(
+                    &[0x18, 0x1D, 0x01, 7]
+                        .iter()
+                        .copied()
+                        .chain(config.serial)
+                        .collect::<Vec<_>>()
+                )
+                .unwrap()
+                .serial_hex()
+            );
+        }
+        Err(e) => panic!("expected WrongDevice, got {e}"),
+        Ok(_) => panic!("expected WrongDevice, got a connection"),
+    }
+}
+
+#[test]
+fn a_silent_port_times_out_with_a_clear_error() {
+    let (_master, slave) = serialport::TTYPort::pair().unwrap();
+    let path = slave.name().unwrap();
+    let start = Instant::now();
+    let err = Rplidar::connect(RplidarConfig::new(&path, 115_200))
+        .err()
+        .expect("no device");
+    assert!(matches!(err, DriverError::Timeout { .. }), "{err}");
+    assert!(err.to_string().contains("GET_INFO"), "{err}");
+    assert!(start.elapsed() < Duration::from_secs(3));
+}
+
+/// Reads one reply: descriptor and payload.
+fn read_reply(port: &mut dyn serialport::SerialPort) -> (Descriptor, Vec<u8>) {
+    let mut head = [0u8; 7];
+    port.read_exact(&mut head).unwrap();
+    let d = Descriptor::decode(&head).unwrap();
+    let mut payload = vec![0u8; d.length as usize];
+    if d.mode == protocol::SendMode::Single {
+        port.read_exact(&mut payload).unwrap();
+    }
+    (d, payload)
+}
+
+#[test]
+fn the_sdk_request_sequence_is_answered_in_order() {
+    // Reference section 1.9: what ultra_simple sends to an A1 (fw 1.29).
+    let (_emu, config) = emulator("sdk", LidarModel::A1, Faults::default());
+    let mut port = serialport::new(config.link.to_str().unwrap(), 115_200)
+        .timeout(Duration::from_secs(2))
+        .open()
+        .unwrap();
+    let mut ask = |bytes: Vec<u8>, expect: Option<u8>| -> Vec<u8> {
+        port.write_all(&bytes).unwrap();
+        match expect {
+            Some(t) => {
+                let (d, p) = read_reply(port.as_mut());
+                assert_eq!(d.data_type, t, "reply to {:02X?}", bytes);
+                p
+            }
+            None => {
+                std::thread::sleep(Duration::from_millis(100));
+                Vec::new()
+            }
+        }
+    };
+    let info = ask(
+        protocol::encode_request(cmd::GET_INFO, &[]),
+        Some(ans::DEVINFO),
+    );
+    assert_eq!(info[0], 0x18);
+    ask(
+        protocol::encode_request(cmd::GET_INFO, &[]),
+        Some(ans::DEVINFO),
+    );
+    let health = ask(
+        protocol::encode_request(cmd::GET_HEALTH, &[]),
+        Some(ans::DEVHEALTH),
+    );
+    assert_eq!(health, vec![0, 0, 0]);
+    let rot = ask(
+        protocol::encode_get_conf(conf::DESIRED_ROT_FREQ, None),
+        Some(ans::GET_LIDAR_CONF),
+    );
+    assert_eq!(
+        u32::from_le_bytes(rot[..4].try_into().unwrap()),
+        conf::DESIRED_ROT_FREQ
+    );
+    ask(protocol::encode_request(cmd::STOP, &[]), None);
+    let typical = ask(
+        protocol::encode_get_conf(conf::SCAN_MODE_TYPICAL, None),
+        Some(ans::GET_LIDAR_CONF),
+    );
+    let mode = u16::from_le_bytes([typical[4], typical[5]]);
+    for t in [
+        conf::SCAN_MODE_US_PER_SAMPLE,
+        conf::SCAN_MODE_MAX_DISTANCE,
+        conf::SCAN_MODE_ANS_TYPE,
+        conf::SCAN_MODE_NAME,
+    ] {
+        let r = ask(
+            protocol::encode_get_conf(t, Some(mode)),
+            Some(ans::GET_LIDAR_CONF),
+        );
+        assert_eq!(u32::from_le_bytes(r[..4].try_into().unwrap()), t);
+        if t == conf::SCAN_MODE_NAME {
+            assert_eq!(&r[4..], b"Express\0");
+        }
+    }
+    let rate = ask(
+        protocol::encode_request(cmd::GET_SAMPLERATE, &[]),
+        Some(ans::SAMPLE_RATE),
+    );
+    assert_eq!(u16::from_le_bytes([rate[0], rate[1]]), 500);
+    port.write_all(&protocol::encode_express_scan(mode as u8))
+        .unwrap();
+    let (d, _) = read_reply(port.as_mut());
+    assert_eq!(d, Descriptor::looping(ans::CAPSULED, 84));
+    port.write_all(&protocol::encode_request(cmd::STOP, &[]))
+        .unwrap();
+}
+
+#[test]
+fn cli_info_scan_capture_and_offline_decode() {
+    let (_emu, config) = emulator("cli", LidarModel::A1, Faults::default());
+    let port = config.link.to_str().unwrap().to_string();
+    let (ok, out, err) = lidarcam(&["lidar", "info", "--port", &port, "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["model"], "A1M8");
+    assert_eq!(v["firmware"], "1.29");
+    assert_eq!(v["health"], "ok");
+    assert_eq!(v["scan_modes"].as_array().unwrap().len(), 2);
+    for key in [
+        "id",
+        "name",
+        "answer_type",
+        "us_per_sample",
+        "max_distance_m",
+    ] {
+        assert!(v["scan_modes"][0].get(key).is_some(), "{key}");
+    }
+    let capture = link_path("cli-capture.bin");
+    let (ok, out, err) = lidarcam(&[
+        "lidar",
+        "scan",
+        "--port",
+        &port,
+        "--count",
+        "3",
+        "--mode",
+        "Standard",
+        "--json",
+        "--capture",
+        capture.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let scans = v["scans"].as_array().unwrap();
+    assert_eq!(scans.len(), 3);
+    for key in [
+        "stamp",
+        "angle_min",
+        "angle_increment",
+        "time_increment",
+        "range_min",
+        "range_max",
+        "ranges",
+        "intensities",
+    ] {
+        assert!(scans[0].get(key).is_some(), "{key}");
+    }
+    // The capture holds host commands and device bytes; offline decoding finds the same
+    // revolutions, sample for sample.
+    let (ok, out, err) = lidarcam(&[
+        "lidar",
+        "decode",
+        "--input",
+        capture.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let d: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let decoded = d["scans"].as_array().unwrap();
+    assert!(decoded.len() >= 3, "{} revolutions", decoded.len());
+    for (live, off) in scans.iter().zip(decoded) {
+        let ranges = live["ranges"].as_array().unwrap();
+        let samples = off["samples"].as_array().unwrap();
+        assert_eq!(ranges.len(), samples.len(), "one ray per sample");
+        // ranges[0] is the last sample measured.
+        let last = &samples[samples.len() - 1];
+        let mm = last[1].as_f64().unwrap();
+        if mm > 0.0 {
+            assert!((ranges[0].as_f64().unwrap() * 1000.0 - mm).abs() < 0.01);
+        }
+    }
+    assert_eq!(d["resyncs"], 0);
+    assert!(d.get("skipped_bytes").is_some());
+    std::fs::remove_file(capture).ok();
+}
