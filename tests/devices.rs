@@ -416,3 +416,79 @@ fn cli_info_scan_capture_and_offline_decode() {
     assert!(d.get("skipped_bytes").is_some());
     std::fs::remove_file(capture).ok();
 }
+
+#[test]
+fn cli_bad_input_gets_clear_errors() {
+    let (ok, _, err) = lidarcam(&["lidar", "info", "--port", "/nonexistent/ttyUSB9"]);
+    assert!(!ok);
+    assert!(err.contains("cannot open /nonexistent/ttyUSB9"), "{err}");
+    let missing = link_path("no-such-capture.bin");
+    let (ok, _, err) = lidarcam(&["lidar", "decode", "--input", missing.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains(missing.to_str().unwrap()), "{err}");
+    // Random bytes decode to nothing, every byte accounted as skipped.
+    let junk = link_path("junk-capture.bin");
+    let bytes: Vec<u8> = (0..5000u32)
+        .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+        .collect();
+    std::fs::write(&junk, &bytes).unwrap();
+    let (ok, out, err) = lidarcam(&[
+        "lidar",
+        "decode",
+        "--input",
+        junk.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["scans"].as_array().unwrap().len(), 0);
+    assert!(v["skipped_bytes"].as_u64().unwrap() > 4900, "{v}");
+    std::fs::remove_file(junk).ok();
+    let (_emu, config) = emulator("cli-bad-mode", LidarModel::A1, Faults::default());
+    let port = config.link.to_str().unwrap().to_string();
+    let (ok, _, err) = lidarcam(&["lidar", "scan", "--port", &port, "--mode", "Boost"]);
+    assert!(!ok);
+    assert!(err.contains("Boost") && err.contains("Express"), "{err}");
+}
+
+#[test]
+fn a_truncated_capture_yields_what_it_holds() {
+    let (_emu, config) = emulator("truncated", LidarModel::A1, Faults::default());
+    let mut lidar = connect(&config);
+    let capture = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    struct Sink(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+    impl Write for Sink {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    lidar.set_capture(Box::new(Sink(capture.clone())));
+    let m = lidar.choose_mode(Some("Express")).unwrap();
+    lidar.start_scan(&m).unwrap();
+    let live: Vec<LaserScan> = (0..4).map(|_| lidar.next_scan().unwrap()).collect();
+    drop(lidar);
+    let bytes = capture.lock().unwrap().clone();
+    let full = lidarcam::rplidar::decode_capture(&bytes);
+    assert!(full.scans.len() >= 4);
+    for (a, b) in live.iter().zip(&full.scans) {
+        assert_eq!(a.ranges.len(), b.samples.len());
+    }
+    let mut previous = 0;
+    for cut in [
+        bytes.len() / 4,
+        bytes.len() / 2,
+        bytes.len() * 3 / 4,
+        bytes.len() - 3,
+    ] {
+        let part = lidarcam::rplidar::decode_capture(&bytes[..cut]);
+        assert!(part.scans.len() >= previous && part.scans.len() <= full.scans.len());
+        for (a, b) in part.scans.iter().zip(&full.scans) {
+            assert_eq!(a.samples, b.samples, "a cut changes nothing before it");
+        }
+        previous = part.scans.len();
+    }
+}

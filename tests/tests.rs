@@ -7,3 +7,4 @@ mod common;
 mod detection;
 mod devices;
 mod end_to_end;
+mod logs;

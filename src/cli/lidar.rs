@@ -321,9 +321,10 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             }
             let stats = handle.stop();
             eprintln!(
-                "served {} requests, sent {} samples, {} junk bytes, {} dropped, {} hang-ups",
+                "served {} requests, sent {} samples in {} revolutions, {} junk bytes, {} dropped, {} hang-ups",
                 stats.requests,
                 stats.samples_sent,
+                stats.revolutions,
                 stats.junk_bytes,
                 stats.dropped_bytes,
                 stats.hangups

@@ -87,6 +87,8 @@ pub struct EmulatorStats {
     /// Request names in the order received (the first 256).
     pub request_log: Vec<String>,
     pub samples_sent: u64,
+    /// Revolutions begun while streaming.
+    pub revolutions: u64,
     pub junk_bytes: u64,
     pub dropped_bytes: u64,
     pub hangups: u64,
@@ -542,6 +544,7 @@ impl Emulator {
             .collect();
         self.revolution.sort_by_key(|s| s.0);
         self.rev_pos = 0;
+        self.with_stats(|s| s.revolutions += 1);
     }
 
     fn next_sample(&mut self) -> ((u16, u16, u8), bool) {

@@ -283,9 +283,9 @@ struct ChannelInfo {
 
 /// Streams the messages of an MCAP file in file order, with bounded memory (one chunk at a
 /// time). Damage is recorded in [`McapReader::damage`], never fatal.
-pub struct McapReader {
+pub struct McapReader<R = BufReader<File>> {
     path: PathBuf,
-    file: BufReader<File>,
+    file: R,
     len: u64,
     pos: u64,
     schemas: HashMap<u16, (String, String)>,
@@ -305,7 +305,18 @@ impl McapReader {
         };
         let file = File::open(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
-        let mut file = BufReader::with_capacity(1 << 16, file);
+        McapReader::from_reader(BufReader::with_capacity(1 << 16, file), len, path)
+    }
+}
+
+impl<R: Read + Seek> McapReader<R> {
+    /// Reads from any seekable source of `len` bytes; `name` is used in messages.
+    pub fn from_reader(mut file: R, len: u64, name: &Path) -> Result<McapReader<R>, LogError> {
+        let path = name;
+        let io = |source| LogError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
         let mut magic = [0u8; 8];
         let got = read_up_to(&mut file, &mut magic).map_err(io)?;
         if got < 8 || magic != mcap::MAGIC {
@@ -550,7 +561,7 @@ impl McapReader {
     }
 }
 
-impl Iterator for McapReader {
+impl<R: Read + Seek> Iterator for McapReader<R> {
     type Item = LogMessage;
     fn next(&mut self) -> Option<LogMessage> {
         self.next_message()

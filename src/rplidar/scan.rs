@@ -94,7 +94,8 @@ impl ScanAssembler {
 /// and the stamp) and `sample_period` the time between samples (seconds). The ray grid comes
 /// from the sample angles: the step is the median angle difference, each sample goes to the
 /// ray its angle falls on (samples lost on the line leave rays with no return rather than
-/// shifting their neighbours), and the grid is the least-squares line through them. A range
+/// shifting their neighbours; every sample keeps a ray of its own), and the grid is the
+/// least-squares line through them. A range
 /// of 0 (no return) becomes `+inf` as rplidar_ros publishes it. Returns `None` for fewer than
 /// two samples.
 pub fn to_laser_scan(
@@ -124,13 +125,15 @@ pub fn to_laser_scan(
     if step <= 0.0 {
         return None;
     }
-    // Ray index of every sample; a repeated index (two samples on one ray) keeps the first.
+    // Ray index of every sample, step by step: a normal step moves one ray, a step of about
+    // k median steps (samples lost between) moves k. Rounding each step, not the distance from
+    // the first sample, keeps the quantised angles (1/64 degree) from drifting a ray off.
     let mut rays: Vec<(usize, usize)> = Vec::with_capacity(n);
-    for (i, u) in unwrapped.iter().enumerate() {
-        let k = ((u - unwrapped[0]) / step).round() as usize;
-        if rays.last().is_none_or(|&(last, _)| k > last) {
-            rays.push((k, i));
-        }
+    rays.push((0, 0));
+    for i in 1..n {
+        let d = unwrapped[i] - unwrapped[i - 1];
+        let k = rays[i - 1].0 + ((d / step).round() as usize).max(1);
+        rays.push((k, i));
     }
     let count = rays.last().map_or(0, |r| r.0) + 1;
     if count > MAX_SAMPLES_PER_SCAN {
@@ -253,6 +256,14 @@ mod tests {
         let scan = to_laser_scan(&missing, 0.0, 1e-3, 0.15, 12.0).unwrap();
         assert!(scan.ranges[0].is_infinite() && !scan.is_valid(0));
         // Samples lost on the line leave empty rays; the others keep their angles.
+        // Express-mode angles: a step of 0.4955 degrees quantised to 1/64 (steps of 31 and 32
+        // Q6): one ray per sample over a whole revolution, none merged.
+        let quantised: Vec<Sample> = (0..726)
+            .map(|i| sample(((i as f64 * 0.4955 * 64.0).round() / 64.0) as f32, false))
+            .collect();
+        let scan = to_laser_scan(&quantised, 0.0, 1e-3, 0.15, 12.0).unwrap();
+        assert_eq!(scan.ranges.len(), 726);
+        assert!((scan.angle_increment.to_degrees() - 0.4955).abs() < 1e-4);
         let mut gappy = samples.clone();
         gappy.drain(3..6);
         let scan = to_laser_scan(&gappy, 0.0, 1e-3, 0.15, 12.0).unwrap();

@@ -1,0 +1,462 @@
+//! Logs: MCAP written and read back scan by scan, cut and corrupted files, a killed recorder,
+//! ROS 1 bags, the CLI, and `sim drive` checked against its own truth.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, Faults};
+use lidarcam::lidar2d::{LaserScan, LidarModel};
+use lidarcam::log::convert::{nanos, scan_to_msg};
+use lidarcam::log::msgs::{LaserScanMsg, OdometryMsg, RosMessage, TfMessage};
+use lidarcam::log::reader::{decode, decode_scan};
+use lidarcam::log::rosbag1::BagWriter;
+use lidarcam::log::{LogReader, LogWriter};
+use lidarcam::rig::default_rig;
+use lidarcam::sim::Scene;
+use lidarcam::sim::drive::{DriveConfig, Trajectory, drive_scene, simulate_drive};
+use lidarcam::sim::lidar::{Spin, simulate_revolution};
+use nalgebra::{Point3, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::common::{lidarcam, link_path};
+use crate::end_to_end::tempdir;
+
+/// Simulated clockwise scans of the room, `n` of them, 0.18 s apart from t = 1.8e9 s.
+fn scans(n: usize, seed: u64) -> Vec<LaserScan> {
+    let scene = Scene::room();
+    let spec = LidarModel::A1.spec();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let pose = lidarcam::geometry::Pose3::translation(0.0, 0.0, 0.2);
+    (0..n)
+        .map(|i| {
+            simulate_revolution(
+                &scene,
+                &spec,
+                &spec.typical_noise,
+                &|_| pose,
+                1.8e9 + 0.18 * i as f64,
+                Spin::Clockwise,
+                &mut rng,
+            )
+        })
+        .collect()
+}
+
+/// Writes `scans` to an MCAP log, one chunk per `per_chunk` scans; returns the file length
+/// after each chunk and the messages written by then.
+fn write_log(path: &Path, scans: &[LaserScan], per_chunk: usize) -> Vec<(u64, usize)> {
+    let mut w = LogWriter::create(path).unwrap();
+    w.flush_interval = Duration::from_secs(3600);
+    let mut ends = Vec::new();
+    for (i, s) in scans.iter().enumerate() {
+        w.write(
+            "/lidar_low/scan",
+            nanos(s.stamp),
+            &scan_to_msg(s, "lidar_low"),
+        )
+        .unwrap();
+        if (i + 1) % per_chunk == 0 {
+            w.flush().unwrap();
+            ends.push((std::fs::metadata(path).unwrap().len(), i + 1));
+        }
+    }
+    w.finish().unwrap();
+    ends
+}
+
+fn read_scans(path: &Path) -> (Vec<LaserScan>, LogReader) {
+    let mut r = LogReader::open(path).unwrap();
+    let mut out = Vec::new();
+    while let Some(m) = r.next_message() {
+        if let Some(s) = decode_scan(&m) {
+            out.push(s.unwrap());
+        }
+    }
+    (out, r)
+}
+
+#[test]
+fn mcap_round_trip_scan_by_scan() {
+    let dir = tempdir("log-roundtrip");
+    let path = dir.join("scans.mcap");
+    let original = scans(30, 1);
+    write_log(&path, &original, 7);
+    let (back, reader) = read_scans(&path);
+    assert!(reader.damage().is_empty(), "{:?}", reader.damage());
+    assert_eq!(back.len(), original.len());
+    for (a, b) in original.iter().zip(&back) {
+        assert_eq!(a.ranges, b.ranges);
+        assert_eq!(a.intensities, b.intensities);
+        assert!((a.stamp - b.stamp).abs() < 1e-6);
+        assert!((a.angle_min - b.angle_min).abs() < 1e-6);
+        assert!((a.angle_increment - b.angle_increment).abs() < 1e-9);
+        assert!((a.time_increment - b.time_increment).abs() < 1e-9);
+    }
+    // The file follows the ROS 2 MCAP conventions (profile, schema encoding, channel QoS).
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a finished log has a summary");
+    let channel = summary.channels.values().next().unwrap();
+    assert_eq!(channel.message_encoding, "cdr");
+    assert!(channel.metadata.contains_key("offered_qos_profiles"));
+    let schema = channel.schema.as_ref().unwrap();
+    assert_eq!(schema.name, "sensor_msgs/msg/LaserScan");
+    assert_eq!(schema.encoding, "ros2msg");
+    assert!(
+        std::str::from_utf8(&schema.data)
+            .unwrap()
+            .contains("MSG: std_msgs/Header")
+    );
+    let header = mcap::read::LinearReader::new(&bytes)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    assert!(matches!(header, mcap::records::Record::Header(h) if h.profile == "ros2"));
+}
+
+#[test]
+fn a_log_cut_at_any_byte_keeps_every_complete_chunk() {
+    let dir = tempdir("log-cut");
+    let path = dir.join("full.mcap");
+    let original = scans(40, 2);
+    let ends = write_log(&path, &original, 4);
+    let bytes = std::fs::read(&path).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let cut_path = dir.join("cut.mcap");
+    for _ in 0..40 {
+        let cut = rand::Rng::random_range(&mut rng, 8..bytes.len());
+        std::fs::write(&cut_path, &bytes[..cut]).unwrap();
+        let (back, reader) = read_scans(&cut_path);
+        let complete = ends
+            .iter()
+            .filter(|(end, _)| *end as usize <= cut)
+            .map(|e| e.1)
+            .max()
+            .unwrap_or(0);
+        assert!(
+            back.len() >= complete,
+            "cut at {cut}: {} scans, {complete} in complete chunks",
+            back.len()
+        );
+        for (a, b) in original.iter().zip(&back) {
+            assert_eq!(a.ranges, b.ranges, "cut at {cut}");
+        }
+        if cut < ends.last().unwrap().0 as usize {
+            assert!(
+                !reader.damage().is_empty(),
+                "a cut inside the data is reported"
+            );
+        }
+    }
+}
+
+#[test]
+fn damage_in_the_middle_is_skipped_and_reading_resumes() {
+    let dir = tempdir("log-corrupt");
+    let path = dir.join("full.mcap");
+    let original = scans(40, 3);
+    let ends = write_log(&path, &original, 4);
+    let mut bytes = std::fs::read(&path).unwrap();
+    // Scribble over the middle of the 5th chunk.
+    let (start, end) = (ends[3].0 as usize, ends[4].0 as usize);
+    let mid = (start + end) / 2;
+    for b in &mut bytes[mid..mid + 40] {
+        *b ^= 0xA5;
+    }
+    let bad = dir.join("bad.mcap");
+    std::fs::write(&bad, &bytes).unwrap();
+    let (back, reader) = read_scans(&bad);
+    let damage = reader.damage();
+    assert_eq!(damage.len(), 1, "{damage:?}");
+    assert!(
+        damage[0].offset as usize >= start && (damage[0].offset as usize) < end,
+        "{damage:?}"
+    );
+    // Every scan but the damaged chunk's 4, in order.
+    assert_eq!(back.len(), original.len() - 4);
+    let expected: Vec<&LaserScan> = original
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !(16..20).contains(i))
+        .map(|x| x.1)
+        .collect();
+    for (a, b) in expected.iter().zip(&back) {
+        assert_eq!(a.ranges, b.ranges);
+    }
+    // The CLI says where the damage is.
+    let (ok, out, err) = lidarcam(&["log", "info", bad.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["topics"][0]["count"], 36);
+    assert_eq!(v["damage"][0]["offset"], damage[0].offset);
+}
+
+#[test]
+fn random_bytes_and_wrong_files_give_clear_errors() {
+    let dir = tempdir("log-bad");
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"not a log at all").unwrap();
+    let (ok, _, err) = lidarcam(&["log", "info", junk.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains("not an MCAP file or ROS 1 bag"), "{err}");
+    // An MCAP magic followed by random bytes: no panic, damage reported.
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut bytes = mcap::MAGIC.to_vec();
+    bytes.extend((0..20_000).map(|_| rand::Rng::random::<u8>(&mut rng)));
+    std::fs::write(&junk, &bytes).unwrap();
+    let (ok, out, err) = lidarcam(&["log", "info", junk.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["messages"], 0);
+    assert!(!v["damage"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn ros1_bags_read_like_mcap_logs() {
+    let dir = tempdir("log-bag");
+    let path = dir.join("scans.bag");
+    let original = scans(12, 4);
+    let mut bag = BagWriter::create(&path).unwrap();
+    for s in &original {
+        bag.write_message(
+            "/lidar_low/scan",
+            nanos(s.stamp),
+            &scan_to_msg(s, "lidar_low"),
+        )
+        .unwrap();
+    }
+    let (tf, _) = lidarcam::log::convert::rig_static_transforms(&default_rig(), 1.8e9);
+    bag.write_message("/tf_static", nanos(1.8e9), &tf).unwrap();
+    bag.finish().unwrap();
+    let (back, reader) = read_scans(&path);
+    assert_eq!(reader.format(), "ros1bag");
+    assert_eq!(back.len(), original.len());
+    for (a, b) in original.iter().zip(&back) {
+        assert_eq!(a.ranges, b.ranges);
+    }
+    let (ok, out, err) = lidarcam(&["log", "info", path.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let topics = v["topics"].as_array().unwrap();
+    let scan_topic = topics
+        .iter()
+        .find(|t| t["name"] == "/lidar_low/scan")
+        .unwrap();
+    assert_eq!(scan_topic["type"], LaserScanMsg::ROS2_TYPE);
+    assert_eq!(scan_topic["count"], 12);
+    assert!(
+        topics
+            .iter()
+            .any(|t| t["name"] == "/tf_static" && t["type"] == TfMessage::ROS2_TYPE)
+    );
+    // The earliest message is the /tf_static at 1.8e9 s, the latest the last scan.
+    assert!((v["start"].as_f64().unwrap() - 1.8e9).abs() < 1e-3);
+    assert!((v["end"].as_f64().unwrap() - original.last().unwrap().stamp).abs() < 1e-3);
+    // Export the bag's scans as CSV: one row per ray.
+    let csv = dir.join("scans.csv");
+    let (ok, _, err) = lidarcam(&[
+        "log",
+        "export-scans",
+        path.to_str().unwrap(),
+        "--topic",
+        "/lidar_low/scan",
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let rows = text.lines().count() - 1;
+    assert_eq!(rows, original.iter().map(|s| s.ranges.len()).sum::<usize>());
+    assert!(text.starts_with("scan,stamp,ray,angle_rad,range_m,intensity,ray_time"));
+}
+
+fn emulators(name: &str) -> (Vec<rplidar_emulator::EmulatorHandle>, Vec<PathBuf>) {
+    let mut handles = Vec::new();
+    let mut links = Vec::new();
+    for (i, lidar) in default_rig().lidars.iter().enumerate() {
+        let mut c =
+            EmulatorConfig::new(link_path(&format!("{name}-{}", lidar.name)), LidarModel::A1);
+        c.serial[15] = i as u8;
+        c.seed = i as u64 + 1;
+        c.world_from_lidar = lidar.base_from_lidar.to_pose().unwrap();
+        links.push(c.link.clone());
+        handles.push(rplidar_emulator::spawn(c).unwrap());
+    }
+    (handles, links)
+}
+
+fn record_args(rig: &Path, out: &Path, links: &[PathBuf]) -> Vec<String> {
+    let mut args = vec![
+        "record".to_string(),
+        "--rig".into(),
+        rig.display().to_string(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    for (lidar, link) in default_rig().lidars.iter().zip(links) {
+        args.push("--lidar".into());
+        args.push(format!("{}={}", lidar.name, link.display()));
+    }
+    args
+}
+
+#[test]
+fn record_two_emulated_lidars_and_read_back() {
+    let dir = tempdir("log-record");
+    let (_emus, links) = emulators("record");
+    let out = dir.join("rec.mcap");
+    let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
+    let mut args = record_args(&rig, &out, &links);
+    args.extend(["--duration".into(), "2.5".into(), "--json".into()]);
+    let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    let (ok, stdout, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let (ok, info, err) = lidarcam(&["log", "info", out.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let info: serde_json::Value = serde_json::from_str(&info).unwrap();
+    for l in report["lidars"].as_array().unwrap() {
+        let recorded = l["scans_recorded"].as_u64().unwrap();
+        assert!(recorded >= 10, "{l}");
+        let t = info["topics"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["name"] == l["topic"])
+            .unwrap();
+        assert_eq!(
+            t["count"].as_u64().unwrap(),
+            recorded,
+            "every scan recorded is in the log"
+        );
+        assert_eq!(t["type"], "sensor_msgs/msg/LaserScan");
+    }
+    assert!(report["cpu_share"].as_f64().is_some());
+    // Each scan sees the room from its LiDAR's mounting.
+    let (back, _) = read_scans(&out);
+    assert!(back.len() >= 20);
+    let mut r = LogReader::open(&out).unwrap();
+    let scene = Scene::room();
+    while let Some(m) = r.next_message() {
+        let Some(Ok(scan)) = decode_scan(&m) else {
+            continue;
+        };
+        let lidar = default_rig()
+            .lidars
+            .into_iter()
+            .find(|l| m.topic == format!("/{}/scan", l.name))
+            .unwrap();
+        let pose = lidar.base_from_lidar.to_pose().unwrap();
+        let (close, _) = agreement(&scene, &scan, &|_| pose);
+        assert!(close > 0.9, "{close}");
+    }
+}
+
+#[test]
+fn a_killed_recorder_leaves_a_readable_log() {
+    let dir = tempdir("log-kill");
+    let (_emus, links) = emulators("kill");
+    let out = dir.join("killed.mcap");
+    let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_lidarcam"))
+        .args(record_args(&rig, &out, &links))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(3500));
+    child.kill().unwrap(); // SIGKILL: no chance to finish the file
+    child.wait().unwrap();
+    let (back, reader) = read_scans(&out);
+    // About 3 s of two LiDARs at 5.5 Hz, less the last unfinished chunk (at most 1 s).
+    assert!(back.len() >= 15, "{} scans survived", back.len());
+    assert!(reader.damage().len() <= 1, "{:?}", reader.damage());
+}
+
+/// Share of valid rays within 5 cm of the noiseless range when ray `i` is cast from
+/// `world_from_lidar_at(stamp + i * time_increment)`.
+fn agreement(
+    scene: &Scene,
+    scan: &LaserScan,
+    world_from_lidar_at: &dyn Fn(f64) -> lidarcam::geometry::Pose3,
+) -> (f64, usize) {
+    let (mut close, mut total) = (0usize, 0usize);
+    for i in 0..scan.ranges.len() {
+        if !scan.is_valid(i) {
+            continue;
+        }
+        let pose = world_from_lidar_at(scan.stamp + scan.time_increment * i as f64);
+        let a = scan.angle(i);
+        let origin: Point3<f64> = pose.translation.vector.into();
+        let dir = pose.rotation * Vector3::new(a.cos(), a.sin(), 0.0);
+        if let Some(hit) = scene.cast(&origin, &dir) {
+            total += 1;
+            if (scan.ranges[i] as f64 - hit.distance).abs() < 0.05 {
+                close += 1;
+            }
+        }
+    }
+    (close as f64 / total.max(1) as f64, total)
+}
+
+#[test]
+fn sim_drive_logs_agree_with_their_truth() {
+    let dir = tempdir("sim-drive");
+    let out = dir.join("drive.mcap");
+    let rig = default_rig();
+    let mut cfg = DriveConfig::new(4.0, 3);
+    cfg.camera_fps = 2.0;
+    let report = simulate_drive(&rig, &cfg, &out).unwrap();
+    assert!(report.objects.len() >= 3);
+    let (scene, objects) = drive_scene(cfg.seed, cfg.seconds * cfg.speed_mps);
+    assert_eq!(objects, report.objects);
+    let trajectory = Trajectory::new(cfg.seconds + 1.0, cfg.speed_mps, (-2.5, 0.0, 0.0));
+    let mut r = LogReader::open(&out).unwrap();
+    let (mut scans, mut images, mut odom, mut truth_json) = (0, 0, Vec::new(), None);
+    while let Some(m) = r.next_message() {
+        if let Some(scan) = decode_scan(&m) {
+            let scan = scan.unwrap();
+            assert!(
+                scan.time_increment < 0.0,
+                "clockwise, as the driver writes them"
+            );
+            let lidar = rig
+                .lidars
+                .iter()
+                .find(|l| m.topic == format!("/{}/scan", l.name))
+                .unwrap();
+            let base_from_lidar = lidar.base_from_lidar.to_pose().unwrap();
+            // Each ray from the true pose at its own time: motion is in the rays.
+            let (close, n) = agreement(&scene, &scan, &|t| {
+                trajectory.world_from_base(t - cfg.start_time_s) * base_from_lidar
+            });
+            assert!(n > 100 && close > 0.9, "{} : {close:.3} of {n}", m.topic);
+            scans += 1;
+        } else if m.topic == "/odom" {
+            odom.push(decode::<OdometryMsg>(&m).unwrap());
+        } else if m.topic == "/camera/image_raw/compressed" {
+            images += 1;
+        } else if m.topic == "/sim/truth" {
+            truth_json = Some(serde_json::from_slice::<serde_json::Value>(&m.data).unwrap());
+        }
+    }
+    assert_eq!(
+        scans,
+        report.scans.iter().map(|s| s.1).sum::<u64>() as usize
+    );
+    assert_eq!(images, report.images as usize);
+    assert_eq!(odom.len(), 201);
+    // Odometry drifts a little from the truth, not a lot.
+    let last = odom.last().unwrap();
+    let (x, y, _) = trajectory.at(cfg.seconds);
+    let p = last.pose.pose.position;
+    let drift = ((p[0] - x).powi(2) + (p[1] - y).powi(2)).sqrt();
+    assert!(
+        drift < 0.05 * cfg.seconds * cfg.speed_mps + 0.01,
+        "drift {drift}"
+    );
+    let truth = truth_json.expect("truth in the log");
+    assert_eq!(truth["objects"].as_array().unwrap().len(), objects.len());
+}
