@@ -23,7 +23,7 @@ const PIECE: usize = 4096;
 
 fn distance_mm(i: usize) -> u16 {
     // A room-like profile: smooth walls with steps, some dropouts.
-    if i % 37 == 0 {
+    if i.is_multiple_of(37) {
         0
     } else {
         800 + ((i * 7919) % 3000) as u16

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, Faults};
+use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig};
 use lidarcam::lidar2d::{LaserScan, LidarModel};
 use lidarcam::log::convert::{nanos, scan_to_msg};
 use lidarcam::log::msgs::{LaserScanMsg, OdometryMsg, RosMessage, TfMessage};
@@ -459,4 +459,66 @@ fn sim_drive_logs_agree_with_their_truth() {
     );
     let truth = truth_json.expect("truth in the log");
     assert_eq!(truth["objects"].as_array().unwrap().len(), objects.len());
+}
+
+#[test]
+fn identical_lidars_are_told_apart_by_serial_number() {
+    // Two A1s whose ports came up swapped: the rig's serials put each back in its place.
+    let dir = tempdir("log-serial");
+    let mut rig = default_rig();
+    let mut handles = Vec::new();
+    let mut links = Vec::new();
+    for (i, lidar) in rig.lidars.iter().enumerate() {
+        let mut c =
+            EmulatorConfig::new(link_path(&format!("serial-{}", lidar.name)), LidarModel::A1);
+        c.serial = [0x10 + i as u8; 16];
+        c.world_from_lidar = lidar.base_from_lidar.to_pose().unwrap();
+        links.push(c.link.clone());
+        handles.push(rplidar_emulator::spawn(c).unwrap());
+    }
+    // lidar_low's rig entry points at lidar_high's device and the other way round.
+    let serials = ["10".repeat(16), "11".repeat(16)];
+    for (i, lidar) in rig.lidars.iter_mut().enumerate() {
+        lidar.port = Some(links[1 - i].display().to_string());
+        lidar.serial = Some(serials[i].clone());
+    }
+    let rig_path = dir.join("swapped.toml");
+    rig.save(&rig_path, "# test rig with swapped ports")
+        .unwrap();
+    let out = dir.join("serial.mcap");
+    let (ok, stdout, err) = lidarcam(&[
+        "record",
+        "--rig",
+        rig_path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--duration",
+        "1.5",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    for (i, l) in report["lidars"].as_array().unwrap().iter().enumerate() {
+        assert_eq!(l["serial"], serials[i].as_str());
+        assert_eq!(l["port"], links[i].display().to_string(), "{l}");
+    }
+    // And the scans on each topic see the room from that LiDAR's mounting.
+    let scene = Scene::room();
+    let mut r = LogReader::open(&out).unwrap();
+    let mut seen = 0;
+    while let Some(m) = r.next_message() {
+        let Some(Ok(scan)) = decode_scan(&m) else {
+            continue;
+        };
+        let lidar = rig
+            .lidars
+            .iter()
+            .find(|l| m.topic == format!("/{}/scan", l.name))
+            .unwrap();
+        let pose = lidar.base_from_lidar.to_pose().unwrap();
+        let (close, _) = agreement(&scene, &scan, &|_| pose);
+        assert!(close > 0.9, "{}: {close}", m.topic);
+        seen += 1;
+    }
+    assert!(seen >= 10);
 }

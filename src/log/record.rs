@@ -215,24 +215,75 @@ pub fn record(
     }
     let (cpu0, _) = process_usage();
     let start = Instant::now();
-    // Connect every LiDAR first, so a wrong port fails before anything is written.
-    let mut lidars = Vec::new();
-    for spec in &rig.lidars {
-        let port = config
+    // Connect every LiDAR first, so a wrong port fails before anything is written. A LiDAR
+    // whose rig entry names a serial number must be that device: when the ports of two
+    // identical LiDARs come up swapped (USB enumeration order), each is found by its serial
+    // among the rig's other ports and the system's serial ports.
+    let port_of = |name: &str, fallback: &Option<String>| {
+        config
             .ports
             .iter()
-            .find(|(n, _)| n == &spec.name)
+            .find(|(n, _)| n == name)
             .map(|(_, p)| p.clone())
-            .or_else(|| spec.port.clone())
+            .or_else(|| fallback.clone())
+    };
+    let mut candidates: Vec<String> = rig
+        .lidars
+        .iter()
+        .filter_map(|l| port_of(&l.name, &l.port))
+        .collect();
+    let mut claimed: Vec<String> = Vec::new();
+    let mut lidars = Vec::new();
+    for spec in &rig.lidars {
+        let port = port_of(&spec.name, &spec.port)
             .ok_or_else(|| RecordError::NoPort(spec.name.clone()))?;
-        let mut c =
-            RplidarConfig::new(&port, spec.baud.unwrap_or_else(|| default_baud(spec.model)));
-        c.expected_serial = spec.serial.clone();
+        let baud = spec.baud.unwrap_or_else(|| default_baud(spec.model));
         let device = |e: crate::devices::DriverError| RecordError::Device {
             name: spec.name.clone(),
             message: e.to_string(),
         };
-        let mut lidar = Rplidar::connect(c).map_err(device)?;
+        let connect = |p: &str| {
+            let mut c = RplidarConfig::new(p, baud);
+            c.expected_serial = spec.serial.clone();
+            Rplidar::connect(c)
+        };
+        let (port, mut lidar) = match connect(&port) {
+            Ok(l) => (port, l),
+            Err(e)
+                if spec.serial.is_some()
+                    && matches!(
+                        e,
+                        crate::devices::DriverError::WrongDevice { .. }
+                            | crate::devices::DriverError::Open { .. }
+                    ) =>
+            {
+                if candidates.len() == rig.lidars.len() {
+                    candidates.extend(
+                        serialport::available_ports()
+                            .unwrap_or_default()
+                            .into_iter()
+                            .map(|p| p.port_name),
+                    );
+                }
+                let found = candidates
+                    .iter()
+                    .filter(|c| **c != port && !claimed.contains(c))
+                    .find_map(|c| connect(c).ok().map(|l| (c.clone(), l)));
+                match found {
+                    Some((p, l)) => {
+                        ::log::warn!(
+                            "{}: serial {} found at {p}, not at {port}",
+                            spec.name,
+                            l.info().serial_hex()
+                        );
+                        (p, l)
+                    }
+                    None => return Err(device(e)),
+                }
+            }
+            Err(e) => return Err(device(e)),
+        };
+        claimed.push(port.clone());
         let mode = lidar.choose_mode(config.mode.as_deref()).map_err(device)?;
         lidars.push((spec.name.clone(), port, lidar, mode));
     }
