@@ -279,7 +279,7 @@ fn emulators(name: &str) -> (Vec<rplidar_emulator::EmulatorHandle>, Vec<PathBuf>
     for (i, lidar) in default_rig().lidars.iter().enumerate() {
         let mut c =
             EmulatorConfig::new(link_path(&format!("{name}-{}", lidar.name)), LidarModel::A1);
-        c.serial[15] = i as u8;
+        c.serial = [0x10 + i as u8; 16];
         c.seed = i as u64 + 1;
         c.world_from_lidar = lidar.base_from_lidar.to_pose().unwrap();
         links.push(c.link.clone());
@@ -461,31 +461,16 @@ fn sim_drive_logs_agree_with_their_truth() {
     assert_eq!(truth["objects"].as_array().unwrap().len(), objects.len());
 }
 
-#[test]
-fn identical_lidars_are_told_apart_by_serial_number() {
-    // Two A1s whose ports came up swapped: the rig's serials put each back in its place.
-    let dir = tempdir("log-serial");
-    let mut rig = default_rig();
-    let mut handles = Vec::new();
-    let mut links = Vec::new();
-    for (i, lidar) in rig.lidars.iter().enumerate() {
-        let mut c =
-            EmulatorConfig::new(link_path(&format!("serial-{}", lidar.name)), LidarModel::A1);
-        c.serial = [0x10 + i as u8; 16];
-        c.world_from_lidar = lidar.base_from_lidar.to_pose().unwrap();
-        links.push(c.link.clone());
-        handles.push(rplidar_emulator::spawn(c).unwrap());
-    }
-    // lidar_low's rig entry points at lidar_high's device and the other way round.
-    let serials = ["10".repeat(16), "11".repeat(16)];
-    for (i, lidar) in rig.lidars.iter_mut().enumerate() {
-        lidar.port = Some(links[1 - i].display().to_string());
-        lidar.serial = Some(serials[i].clone());
-    }
-    let rig_path = dir.join("swapped.toml");
-    rig.save(&rig_path, "# test rig with swapped ports")
-        .unwrap();
-    let out = dir.join("serial.mcap");
+/// Saves `rig` in `dir`, records `seconds` from it with `--json`, and returns the report.
+fn record_rig(
+    rig: &lidarcam::rig::Rig,
+    dir: &Path,
+    name: &str,
+    seconds: &str,
+) -> (serde_json::Value, PathBuf) {
+    let rig_path = dir.join(format!("{name}.toml"));
+    rig.save(&rig_path, "# test rig").unwrap();
+    let out = dir.join(format!("{name}.mcap"));
     let (ok, stdout, err) = lidarcam(&[
         "record",
         "--rig",
@@ -493,11 +478,26 @@ fn identical_lidars_are_told_apart_by_serial_number() {
         "--out",
         out.to_str().unwrap(),
         "--duration",
-        "1.5",
+        seconds,
         "--json",
     ]);
     assert!(ok, "{err}");
-    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    (serde_json::from_str(&stdout).unwrap(), out)
+}
+
+#[test]
+fn identical_lidars_are_told_apart_by_serial_number() {
+    // Two A1s whose ports came up swapped: the rig's serials put each back in its place.
+    let dir = tempdir("log-serial");
+    let mut rig = default_rig();
+    let (_emus, links) = emulators("serial");
+    // lidar_low's rig entry points at lidar_high's device and the other way round.
+    let serials = ["10".repeat(16), "11".repeat(16)];
+    for (i, lidar) in rig.lidars.iter_mut().enumerate() {
+        lidar.port = Some(links[1 - i].display().to_string());
+        lidar.serial = Some(serials[i].clone());
+    }
+    let (report, out) = record_rig(&rig, &dir, "swapped", "1.5");
     for (i, l) in report["lidars"].as_array().unwrap().iter().enumerate() {
         assert_eq!(l["serial"], serials[i].as_str());
         assert_eq!(l["port"], links[i].display().to_string(), "{l}");
@@ -521,4 +521,69 @@ fn identical_lidars_are_told_apart_by_serial_number() {
         seen += 1;
     }
     assert!(seen >= 10);
+}
+
+#[test]
+fn record_takes_the_camera_from_an_image_folder() {
+    let dir = tempdir("log-camera");
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let mut files = Vec::new();
+    for i in 0..3u8 {
+        let img = image::RgbImage::from_pixel(8, 6, image::Rgb([i * 40, 100, 200]));
+        let p = frames.join(format!("{i:04}.png"));
+        img.save(&p).unwrap();
+        files.push(std::fs::read(&p).unwrap());
+    }
+    let (_emus, links) = emulators("camera");
+    let mut rig = default_rig();
+    for (lidar, link) in rig.lidars.iter_mut().zip(&links) {
+        lidar.port = Some(link.display().to_string());
+    }
+    rig.cameras[0].source = Some(frames.display().to_string());
+    rig.cameras[0].fps = Some(20.0);
+    let (report, out) = record_rig(&rig, &dir, "camera", "1");
+    assert_eq!(report["images_recorded"], 3);
+    let mut r = LogReader::open(&out).unwrap();
+    let mut images = Vec::new();
+    while let Some(m) = r.next_message() {
+        if m.topic == "/camera/image_raw/compressed" {
+            let msg: lidarcam::log::msgs::CompressedImageMsg = decode(&m).unwrap();
+            assert_eq!(msg.format, "png");
+            assert_eq!(msg.header.frame_id, "camera_optical_frame");
+            images.push(msg.data);
+        }
+    }
+    assert_eq!(images, files, "the files' bytes, in name order");
+}
+
+#[test]
+fn record_refuses_unknown_lidars_and_dead_ports() {
+    let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
+    let out = tempdir("log-record-bad").join("x.mcap");
+    let (rig, out_arg) = (rig.to_str().unwrap(), out.to_str().unwrap());
+    let base = [
+        "record",
+        "--rig",
+        rig,
+        "--out",
+        out_arg,
+        "--duration",
+        "1",
+        "--lidar",
+    ];
+    let run = |lidar: &str| lidarcam(&[&base[..], &[lidar]].concat());
+    let (ok, _, err) = run("lidar_middle=/dev/null");
+    assert!(!ok);
+    assert!(err.contains("no LiDAR named `lidar_middle`"), "{err}");
+    let (ok, _, err) = run("lidar_low=/nonexistent/ttyUSB7");
+    assert!(!ok);
+    assert!(
+        err.contains("lidar_low") && err.contains("/nonexistent/ttyUSB7"),
+        "{err}"
+    );
+    assert!(
+        !out.exists(),
+        "nothing written when a LiDAR cannot be opened"
+    );
 }

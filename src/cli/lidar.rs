@@ -142,7 +142,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                     "scan_modes": modes.iter().map(|m| json!({
                         "id": m.id,
                         "name": m.name,
-                        "answer_type": format!("0x{:02X}", m.answer_type),
+                        "answer_type": m.answer_type,
                         "us_per_sample": m.us_per_sample,
                         "max_distance_m": m.max_distance_m,
                         "decodable": m.is_decodable(),
