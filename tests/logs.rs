@@ -587,3 +587,35 @@ fn record_refuses_unknown_lidars_and_dead_ports() {
         "nothing written when a LiDAR cannot be opened"
     );
 }
+
+#[test]
+fn a_lidar_that_stays_away_does_not_hold_up_the_end_of_a_recording() {
+    let dir = tempdir("log-away");
+    let (_emus, mut links) = emulators("away");
+    // lidar_high's device hangs up after 0.5 s and stays away for 30 s.
+    let mut c = EmulatorConfig::new(link_path("away-gone"), LidarModel::A1);
+    c.faults.hangup_every_s = Some(0.5);
+    c.faults.down_for_s = 30.0;
+    links[1] = c.link.clone();
+    let _gone = rplidar_emulator::spawn(c).unwrap();
+    let mut rig = default_rig();
+    for (lidar, link) in rig.lidars.iter_mut().zip(&links) {
+        lidar.port = Some(link.display().to_string());
+    }
+    let start = std::time::Instant::now();
+    let (report, _) = record_rig(&rig, &dir, "away", "2");
+    assert!(
+        start.elapsed() < Duration::from_secs(6),
+        "{:?}",
+        start.elapsed()
+    );
+    // The other LiDAR recorded throughout.
+    assert!(
+        report["lidars"][0]["scans_recorded"].as_u64().unwrap() >= 8,
+        "{report}"
+    );
+    assert!(
+        report["lidars"][1]["scans_recorded"].as_u64().unwrap() <= 5,
+        "{report}"
+    );
+}

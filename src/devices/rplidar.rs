@@ -7,6 +7,8 @@
 //! [`Rplidar::next_scan`].
 
 use std::io::{ErrorKind, Read, Write};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use serialport::{ClearBuffer, SerialPort};
@@ -78,6 +80,8 @@ pub enum DriverError {
     },
     #[error("{port}: the device did not come back within {seconds} s")]
     NotBack { port: String, seconds: u64 },
+    #[error("{port}: interrupted while waiting for the device")]
+    Interrupted { port: String },
     #[error("{port}: device serial {found}, expected {expected}")]
     WrongDevice {
         port: String,
@@ -124,6 +128,8 @@ pub struct Rplidar {
     stats: DriverStats,
     /// Every byte sent and received, in order, when capturing (for `lidar decode`).
     capture: Option<Box<dyn Write + Send>>,
+    /// Set by the owner to stop waiting (a reconnection in progress gives up at once).
+    interrupt: Option<Arc<AtomicBool>>,
     /// Non-fatal problems (DTR on a pseudo-terminal, ...), oldest first.
     pub warnings: Vec<String>,
 }
@@ -179,6 +185,7 @@ impl Rplidar {
             past_decode: DecodeStats::default(),
             stats: DriverStats::default(),
             capture: None,
+            interrupt: None,
             warnings: Vec::new(),
         };
         lidar.handshake()?;
@@ -246,6 +253,18 @@ impl Rplidar {
     /// [`crate::rplidar::decode_capture`] decodes offline.
     pub fn set_capture(&mut self, sink: Box<dyn Write + Send>) {
         self.capture = Some(sink);
+    }
+
+    /// A flag that, once set, makes a pending [`Rplidar::next_scan`] return
+    /// [`DriverError::Interrupted`] instead of waiting for a device to come back.
+    pub fn set_interrupt(&mut self, flag: Arc<AtomicBool>) {
+        self.interrupt = Some(flag);
+    }
+
+    fn interrupted(&self) -> bool {
+        self.interrupt
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::SeqCst))
     }
 
     fn record(&mut self, bytes: &[u8]) {
@@ -600,6 +619,11 @@ impl Rplidar {
         };
         let mut last_progress = Instant::now();
         loop {
+            if self.interrupted() {
+                return Err(DriverError::Interrupted {
+                    port: self.config.port.clone(),
+                });
+            }
             if let Some(scan) = self.ready.pop_front() {
                 self.stats.scans += 1;
                 return Ok(scan);
@@ -643,6 +667,11 @@ impl Rplidar {
         let serial = self.info.serial_hex();
         self.past_decode = add_stats(self.past_decode, self.decoder.stats);
         loop {
+            if self.interrupted() {
+                return Err(DriverError::Interrupted {
+                    port: self.config.port.clone(),
+                });
+            }
             if Instant::now() >= deadline {
                 return Err(DriverError::NotBack {
                     port: self.config.port.clone(),

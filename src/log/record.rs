@@ -120,10 +120,15 @@ fn lidar_thread(
     stop: Arc<AtomicBool>,
     stats: Arc<Mutex<(DriverStats, Option<String>)>>,
 ) {
+    lidar.set_interrupt(stop.clone());
     let result = (|| -> Result<(), String> {
         lidar.start_scan(&mode).map_err(|e| e.to_string())?;
         while !stop.load(Ordering::SeqCst) {
-            let scan = lidar.next_scan().map_err(|e| e.to_string())?;
+            let scan = match lidar.next_scan() {
+                Ok(s) => s,
+                Err(crate::devices::DriverError::Interrupted { .. }) => break,
+                Err(e) => return Err(e.to_string()),
+            };
             if tx.send(Item::Scan(index, scan)).is_err() {
                 break;
             }
