@@ -73,6 +73,9 @@ enum Command {
         /// Scan mode for every LiDAR (id or name).
         #[arg(long)]
         mode: Option<String>,
+        /// Also save each LiDAR's raw bytes as DIR/<lidar>.bin (for `lidar decode`).
+        #[arg(long)]
+        capture_dir: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -170,8 +173,9 @@ fn run() -> Result<()> {
             duration,
             lidar,
             mode,
+            capture_dir,
             json,
-        } => cli::log::run_record(rig, out, duration, lidar, mode, json)?,
+        } => cli::log::run_record(rig, out, duration, lidar, mode, capture_dir, json)?,
         Command::Log { what } => cli::log::run(what)?,
         Command::Demo {
             out,

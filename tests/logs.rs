@@ -304,13 +304,23 @@ fn record_args(rig: &Path, out: &Path, links: &[PathBuf]) -> Vec<String> {
 }
 
 #[test]
-fn record_two_emulated_lidars_and_read_back() {
+fn record_two_emulated_lidars_and_read_back_scan_by_scan() {
     let dir = tempdir("log-record");
     let (_emus, links) = emulators("record");
     let out = dir.join("rec.mcap");
+    let captures = dir.join("captures");
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
     let mut args = record_args(&rig, &out, &links);
-    args.extend(["--duration".into(), "2.5".into(), "--json".into()]);
+    args.extend(
+        [
+            "--duration",
+            "2.5",
+            "--json",
+            "--capture-dir",
+            captures.to_str().unwrap(),
+        ]
+        .map(String::from),
+    );
     let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
     let (ok, stdout, err) = lidarcam(&args);
     assert!(ok, "{err}");
@@ -335,23 +345,43 @@ fn record_two_emulated_lidars_and_read_back() {
         assert_eq!(t["type"], "sensor_msgs/msg/LaserScan");
     }
     assert!(report["cpu_share"].as_f64().is_some());
-    // Each scan sees the room from its LiDAR's mounting.
-    let (back, _) = read_scans(&out);
-    assert!(back.len() >= 20);
-    let mut r = LogReader::open(&out).unwrap();
+    // Scan by scan: the log holds exactly the revolutions in the raw bytes the recorder read
+    // (decoded offline from its captures), and each sees the room from its LiDAR's mounting.
     let scene = Scene::room();
-    while let Some(m) = r.next_message() {
-        let Some(Ok(scan)) = decode_scan(&m) else {
-            continue;
-        };
-        let lidar = default_rig()
-            .lidars
-            .into_iter()
-            .find(|l| m.topic == format!("/{}/scan", l.name))
-            .unwrap();
+    for lidar in default_rig().lidars {
+        let raw = std::fs::read(captures.join(format!("{}.bin", lidar.name))).unwrap();
+        let offline = lidarcam::rplidar::decode_capture(&raw);
+        let mut r = LogReader::open(&out).unwrap();
         let pose = lidar.base_from_lidar.to_pose().unwrap();
-        let (close, _) = agreement(&scene, &scan, &|_| pose);
-        assert!(close > 0.9, "{close}");
+        let mut k = 0;
+        while let Some(m) = r.next_message() {
+            if m.topic != format!("/{}/scan", lidar.name) {
+                continue;
+            }
+            let scan = decode_scan(&m).unwrap().unwrap();
+            let samples = &offline.scans[k].samples;
+            assert_eq!(scan.ranges.len(), samples.len(), "{} scan {k}", lidar.name);
+            for (j, s) in samples.iter().rev().enumerate() {
+                let mm = if scan.ranges[j].is_finite() {
+                    scan.ranges[j] * 1000.0
+                } else {
+                    0.0
+                };
+                assert!(
+                    (mm - s.distance_mm).abs() < 0.01,
+                    "{} scan {k} ray {j}",
+                    lidar.name
+                );
+            }
+            let (close, _) = agreement(&scene, &scan, &|_| pose);
+            assert!(close > 0.9, "{close}");
+            k += 1;
+        }
+        assert!(
+            k >= 10 && offline.scans.len() >= k,
+            "{k} logged, {} captured",
+            offline.scans.len()
+        );
     }
 }
 

@@ -49,14 +49,19 @@ pub fn run_record(
     duration: Option<f64>,
     lidar: Vec<(String, String)>,
     mode: Option<String>,
+    capture_dir: Option<PathBuf>,
     json: bool,
 ) -> Result<()> {
     let rig = Rig::load(&rig)?;
+    if let Some(d) = &capture_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
     let config = RecordConfig {
         out: out.clone(),
         duration: duration.map(Duration::from_secs_f64),
         ports: lidar,
         mode,
+        capture_dir,
     };
     if !json {
         eprintln!(

@@ -36,6 +36,9 @@ pub struct RecordConfig {
     pub ports: Vec<(String, String)>,
     /// Scan mode for every LiDAR (id or name); default: the driver's choice.
     pub mode: Option<String>,
+    /// Also save each LiDAR's raw bytes (both directions, in order) as `DIR/<lidar>.bin`, for
+    /// `lidar decode`.
+    pub capture_dir: Option<PathBuf>,
 }
 
 /// How one LiDAR did.
@@ -289,6 +292,14 @@ pub fn record(
             Err(e) => return Err(device(e)),
         };
         claimed.push(port.clone());
+        if let Some(dir) = &config.capture_dir {
+            let path = dir.join(format!("{}.bin", spec.name));
+            let file = std::fs::File::create(&path).map_err(|e| RecordError::Device {
+                name: spec.name.clone(),
+                message: format!("creating the capture {}: {e}", path.display()),
+            })?;
+            lidar.set_capture(Box::new(std::io::BufWriter::new(file)));
+        }
         let mode = lidar.choose_mode(config.mode.as_deref()).map_err(device)?;
         lidars.push((spec.name.clone(), port, lidar, mode));
     }
