@@ -27,6 +27,9 @@ use crate::log::msgs::RosMessage;
 const CHUNK_BYTES: u64 = 1 << 20;
 /// Records larger than this are taken for corruption, not read into memory.
 const MAX_RECORD_BYTES: u64 = 1 << 30;
+/// Chunks claiming more than this uncompressed are taken for corruption: the `mcap` crate
+/// allocates the claimed size before decompressing (found by fuzzing).
+const MAX_CHUNK_UNCOMPRESSED: u64 = 512 << 20;
 
 /// QoS rosbag2 records for ordinary sensor topics: reliable, volatile, keep last 10.
 const QOS_DEFAULT: &str = "- history: 1\n  depth: 10\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n  avoid_ros_namespace_conventions: false\n";
@@ -390,26 +393,13 @@ impl<R: Read + Seek> McapReader<R> {
         let record = mcap::read::parse_record(opcode, body).map_err(|e| e.to_string())?;
         match record {
             Record::Chunk { header, data } => {
-                let has_crc = header.uncompressed_crc != 0;
-                let reader =
-                    mcap::read::ChunkReader::new(header, &data).map_err(|e| e.to_string())?;
-                let mut inner = Vec::new();
-                let mut error = None;
-                for r in reader {
-                    match r {
-                        Ok(r) => inner.push(r.into_owned()),
-                        Err(e) => {
-                            error = Some(e.to_string());
-                            break;
-                        }
-                    }
-                }
+                let (inner, error) = chunk_records(&header, &data)?;
                 if let Some(e) = error {
                     let parsed = inner
                         .iter()
                         .filter(|r| matches!(r, Record::Message { .. }))
                         .count();
-                    if has_crc {
+                    if header.uncompressed_crc != 0 {
                         // Some bytes are wrong and we cannot tell which: keep none of it.
                         self.lost_messages += parsed as u64;
                         return Err(format!(
@@ -566,6 +556,88 @@ impl<R: Read + Seek> Iterator for McapReader<R> {
     fn next(&mut self) -> Option<LogMessage> {
         self.next_message()
     }
+}
+
+/// The records of a chunk: decompressed (bounded by the sizes the header claims, checked
+/// first), CRC-checked, then parsed one by one. `Err`: nothing in the chunk is usable; `Ok` with
+/// an error: the records before the first bad one, and what was wrong.
+///
+/// Written here rather than through `mcap::read::ChunkReader`, which allocates whatever size a
+/// (possibly damaged) header claims and follows chunks nested in chunks (found by fuzzing).
+fn chunk_records(
+    h: &mcap::records::ChunkHeader,
+    data: &[u8],
+) -> Result<(Vec<Record<'static>>, Option<String>), String> {
+    if h.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+        return Err(format!(
+            "chunk claims {} bytes uncompressed",
+            h.uncompressed_size
+        ));
+    }
+    let size = h.uncompressed_size as usize;
+    let raw: std::borrow::Cow<[u8]> = match h.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(data),
+        "zstd" => zstd::bulk::decompress(data, size)
+            .map_err(|e| format!("zstd: {e}"))?
+            .into(),
+        "lz4" => {
+            let mut out = Vec::with_capacity(size);
+            let decoder = lz4::Decoder::new(data).map_err(|e| format!("lz4: {e}"))?;
+            decoder
+                .take(size as u64 + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
+            out.into()
+        }
+        other => {
+            return Err(format!(
+                "chunk compressed with `{other}`, which this reader does not know"
+            ));
+        }
+    };
+    if raw.len() != size {
+        return Err(format!(
+            "chunk holds {} bytes, its header says {size}",
+            raw.len()
+        ));
+    }
+    if h.uncompressed_crc != 0 && crc32fast::hash(&raw) != h.uncompressed_crc {
+        return Err("chunk CRC mismatch".to_string());
+    }
+    let mut records = Vec::new();
+    let mut pos = 0usize;
+    while pos < raw.len() {
+        if raw.len() - pos < 9 {
+            return Ok((
+                records,
+                Some(format!("record header cut short at chunk byte {pos}")),
+            ));
+        }
+        let opcode = raw[pos];
+        let len = u64::from_le_bytes(raw[pos + 1..pos + 9].try_into().expect("8 bytes"));
+        let left = (raw.len() - pos - 9) as u64;
+        if len > left {
+            return Ok((
+                records,
+                Some(format!(
+                    "record at chunk byte {pos} claims {len} bytes, {left} left"
+                )),
+            ));
+        }
+        let body = &raw[pos + 9..pos + 9 + len as usize];
+        if opcode == op::CHUNK {
+            return Ok((
+                records,
+                Some(format!("chunk nested in a chunk at chunk byte {pos}")),
+            ));
+        }
+        match mcap::read::parse_record(opcode, body) {
+            Ok(r) => records.push(r.into_owned()),
+            Err(e) => return Ok((records, Some(format!("record at chunk byte {pos}: {e}")))),
+        }
+        pos += 9 + len as usize;
+    }
+    Ok((records, None))
 }
 
 /// `read` until `buf` is full or the end of the file.
