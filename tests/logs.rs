@@ -649,3 +649,51 @@ fn a_lidar_that_stays_away_does_not_hold_up_the_end_of_a_recording() {
         "{report}"
     );
 }
+
+/// An MCAP chunk record with the given header fields and payload.
+fn chunk_record(uncompressed_size: u64, compression: &str, payload: &[u8]) -> Vec<u8> {
+    let mut body = Vec::new();
+    body.extend(0u64.to_le_bytes()); // message start time
+    body.extend(0u64.to_le_bytes()); // message end time
+    body.extend(uncompressed_size.to_le_bytes());
+    body.extend(0u32.to_le_bytes()); // no CRC
+    body.extend((compression.len() as u32).to_le_bytes());
+    body.extend(compression.as_bytes());
+    body.extend((payload.len() as u64).to_le_bytes());
+    body.extend(payload);
+    let mut rec = vec![0x06];
+    rec.extend((body.len() as u64).to_le_bytes());
+    rec.extend(body);
+    rec
+}
+
+#[test]
+fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
+    // Found by fuzzing: a chunk header claiming exabytes made the reader allocate them.
+    let dir = tempdir("log-liars");
+    let good = dir.join("good.mcap");
+    let original = scans(6, 7);
+    write_log(&good, &original, 3);
+    let bytes = std::fs::read(&good).unwrap();
+    for bad_chunk in [
+        chunk_record(
+            7_161_677_110_969_594_951,
+            "zstd",
+            &[0x28, 0xB5, 0x2F, 0xFD, 0, 0],
+        ),
+        chunk_record(40, "", &chunk_record(10, "", &[0; 10])), // a chunk inside a chunk
+        chunk_record(1000, "lz4", &[1, 2, 3, 4]),
+    ] {
+        // The bad chunk goes right after the header record; the good chunks follow.
+        let header_len = 8 + 9 + u64::from_le_bytes(bytes[9..17].try_into().unwrap()) as usize;
+        let mut spliced = bytes[..header_len].to_vec();
+        spliced.extend(&bad_chunk);
+        spliced.extend(&bytes[header_len..]);
+        let path = dir.join("spliced.mcap");
+        std::fs::write(&path, &spliced).unwrap();
+        let (back, reader) = read_scans(&path);
+        assert_eq!(back.len(), original.len(), "every good chunk still read");
+        assert_eq!(reader.damage().len(), 1, "{:?}", reader.damage());
+        assert_eq!(reader.damage()[0].offset as usize, header_len);
+    }
+}
