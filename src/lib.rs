@@ -19,6 +19,7 @@
 
 pub mod calib;
 pub mod camera;
+pub mod contour;
 pub mod demo;
 pub mod devices;
 pub mod geometry;

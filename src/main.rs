@@ -84,10 +84,25 @@ enum Command {
         #[command(subcommand)]
         what: cli::log::LogCommand,
     },
+    /// Object contours in images.
+    Contour {
+        #[command(subcommand)]
+        what: cli::contour::ContourCommand,
+    },
 }
 
 #[derive(Subcommand)]
 enum SimCommand {
+    /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
+    /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
+    Contours {
+        #[arg(long)]
+        count: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The robot driving past known objects: scans of every LiDAR, camera frames, odometry
     /// and the truth, as an MCAP log like `record` writes.
     Drive {
@@ -177,6 +192,7 @@ fn run() -> Result<()> {
             json,
         } => cli::log::run_record(rig, out, duration, lidar, mode, capture_dir, json)?,
         Command::Log { what } => cli::log::run(what)?,
+        Command::Contour { what } => cli::contour::run(what)?,
         Command::Demo {
             out,
             seed,
@@ -229,6 +245,19 @@ fn run() -> Result<()> {
                     start.elapsed().as_secs_f64()
                 );
             }
+        }
+        Command::Sim {
+            what: SimCommand::Contours { count, seed, out },
+        } => {
+            let start = Instant::now();
+            let objects = lidarcam::sim::contours::write_contour_dataset(&out, count, seed)
+                .with_context(|| format!("writing {}", out.display()))?;
+            let total: usize = objects.iter().map(|o| o.len()).sum();
+            println!(
+                "wrote {count} views with {total} objects to {} in {:.1} s",
+                out.display(),
+                start.elapsed().as_secs_f64()
+            );
         }
         Command::Sim {
             what:

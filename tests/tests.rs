@@ -4,6 +4,7 @@
 
 mod bad_input;
 mod common;
+mod contours;
 mod detection;
 mod devices;
 mod end_to_end;

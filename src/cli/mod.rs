@@ -1,4 +1,5 @@
 //! Subcommands of the `lidarcam` binary beyond calibration, one file each.
 
+pub mod contour;
 pub mod lidar;
 pub mod log;

@@ -9,9 +9,11 @@
 //!   so edges have true sub-pixel positions), lens distortion, exposure and noise;
 //! - [`lidar`]: RPLiDAR scans (angular step, rate, range noise, dropouts, jitter);
 //! - [`vboard`]: whole V-board calibration sessions with their truth;
-//! - [`drive`]: a drive past known objects, written as an MCAP log with its truth.
+//! - [`drive`]: a drive past known objects, written as an MCAP log with its truth;
+//! - [`contours`]: views with exact contour labels and instance masks, for the contour detector.
 
 pub mod camera;
+pub mod contours;
 pub mod drive;
 pub mod lidar;
 pub mod scene;

@@ -1,0 +1,156 @@
+//! Contour data and the paper's label pipeline, against the simulator's exact labels.
+
+use image::GrayImage;
+use lidarcam::contour::{LabelOptions, paper_label};
+use lidarcam::sim::contours::{SIZE, render_contour_sample, write_contour_dataset};
+
+use crate::common::lidarcam;
+use crate::end_to_end::tempdir;
+
+/// Precision and recall of `pred` against `truth` with a tolerance of `r` pixels (each pixel
+/// counts as matched when the other map has a pixel within `r`; not one-to-one).
+fn tolerant_pr(pred: &GrayImage, truth: &GrayImage, r: i32) -> (f64, f64) {
+    let near = |map: &GrayImage, x: i32, y: i32| {
+        (-r..=r).any(|dy| {
+            (-r..=r).any(|dx| {
+                let (u, v) = (x + dx, y + dy);
+                u >= 0
+                    && v >= 0
+                    && (u as u32) < map.width()
+                    && (v as u32) < map.height()
+                    && map.get_pixel(u as u32, v as u32)[0] > 0
+            })
+        })
+    };
+    let score = |a: &GrayImage, b: &GrayImage| {
+        let (mut hit, mut total) = (0usize, 0usize);
+        for (x, y, p) in a.enumerate_pixels() {
+            if p[0] > 0 {
+                total += 1;
+                if near(b, x as i32, y as i32) {
+                    hit += 1;
+                }
+            }
+        }
+        hit as f64 / total.max(1) as f64
+    };
+    (score(pred, truth), score(truth, pred))
+}
+
+#[test]
+fn labels_are_exact_outlines_of_the_instance_masks() {
+    for index in 0..6 {
+        let s = render_contour_sample(7, index);
+        assert_eq!(s.image.dimensions(), (SIZE, SIZE));
+        assert!(!s.objects.is_empty() && s.objects.len() <= 3);
+        let (w, h) = (SIZE as i64, SIZE as i64);
+        let id = |x: i64, y: i64| s.mask.get_pixel(x as u32, y as u32)[0];
+        for y in 0..h {
+            for x in 0..w {
+                if s.label.get_pixel(x as u32, y as u32)[0] == 0 {
+                    continue;
+                }
+                // On an object, next to another surface.
+                assert!(
+                    id(x, y) > 0,
+                    "view {index}: outline off every object at ({x}, {y})"
+                );
+                let differs = [(1, 0), (-1, 0), (0, 1), (0, -1)].iter().any(|(dx, dy)| {
+                    let (u, v) = (x + dx, y + dy);
+                    u >= 0 && v >= 0 && u < w && v < h && id(u, v) != id(x, y)
+                });
+                assert!(
+                    differs,
+                    "view {index}: outline inside a surface at ({x}, {y})"
+                );
+            }
+        }
+        // Every object-background boundary is labelled.
+        for y in 0..h {
+            for x in 0..w - 1 {
+                let (a, b) = (id(x, y), id(x + 1, y));
+                if a != b && (a == 0 || b == 0) {
+                    let on = if a == 0 { (x + 1, y) } else { (x, y) };
+                    assert_eq!(s.label.get_pixel(on.0 as u32, on.1 as u32)[0], 255);
+                }
+            }
+        }
+    }
+    // Any view renders alone, the same every time.
+    let a = render_contour_sample(7, 3);
+    assert_eq!(a.image, render_contour_sample(7, 3).image);
+    assert_ne!(a.image, render_contour_sample(8, 3).image);
+}
+
+#[test]
+fn the_paper_pipeline_recovers_most_outlines() {
+    // Median over views: the pipeline is a labelling aid, not the detector.
+    let mut f = Vec::new();
+    for index in 0..12 {
+        let s = render_contour_sample(11, index);
+        let r = paper_label(&s.image, &LabelOptions::default());
+        let (p, rc) = tolerant_pr(&r.label, &s.label, 2);
+        f.push(if p + rc > 0.0 {
+            2.0 * p * rc / (p + rc)
+        } else {
+            0.0
+        });
+    }
+    f.sort_by(f64::total_cmp);
+    let median = f[f.len() / 2];
+    println!("paper label pipeline, 12 views: median F {median:.3} (2 px tolerance), all {f:.2?}");
+    assert!(median > 0.6, "median F {median:.3}");
+}
+
+#[test]
+fn sim_contours_and_contour_label_commands() {
+    let dir = tempdir("contours-cli");
+    let (ok, out, err) = lidarcam(&[
+        "sim",
+        "contours",
+        "--count",
+        "3",
+        "--seed",
+        "5",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("wrote 3 views"));
+    for sub in ["images", "labels", "masks"] {
+        for i in 0..3 {
+            let p = dir.join(sub).join(format!("{i:04}.png"));
+            let img = image::open(&p).unwrap();
+            assert_eq!((img.width(), img.height()), (SIZE, SIZE), "{}", p.display());
+        }
+    }
+    let written = write_contour_dataset(&tempdir("contours-lib"), 1, 5).unwrap();
+    assert_eq!(written.len(), 1);
+    let label = dir.join("label.png");
+    let (ok, out, err) = lidarcam(&[
+        "contour",
+        "label",
+        "--image",
+        dir.join("images/0000.png").to_str().unwrap(),
+        "--out",
+        label.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["objects"].is_array());
+    assert_eq!(image::open(&label).unwrap().width(), SIZE);
+    // Bad input: a file that is not an image.
+    let bogus = dir.join("bogus.png");
+    std::fs::write(&bogus, b"not a png").unwrap();
+    let (ok, _, err) = lidarcam(&[
+        "contour",
+        "label",
+        "--image",
+        bogus.to_str().unwrap(),
+        "--out",
+        label.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(err.contains("bogus.png"), "{err}");
+}
