@@ -154,3 +154,94 @@ fn sim_contours_and_contour_label_commands() {
     assert!(!ok);
     assert!(err.contains("bogus.png"), "{err}");
 }
+
+mod detector {
+    use std::path::Path;
+
+    use lidarcam::contour::detect::{ContourDetector, ContourError, default_model_path};
+    use lidarcam::contour::eval::evaluate_dataset;
+    use lidarcam::sim::contours::{render_contour_sample, write_contour_dataset};
+
+    use crate::common::lidarcam;
+    use crate::end_to_end::tempdir;
+
+    #[test]
+    fn bad_models_are_refused_clearly() {
+        let missing = Path::new("/nonexistent/contour.onnx");
+        match ContourDetector::load(missing) {
+            Err(ContourError::Model { message, .. }) => assert!(message.contains("no such file")),
+            other => panic!("{:?}", other.err()),
+        }
+        let dir = tempdir("contour-bad-model");
+        let junk = dir.join("junk.onnx");
+        std::fs::write(&junk, b"\x08\x07garbage that is not a protobuf model").unwrap();
+        assert!(matches!(
+            ContourDetector::load(&junk),
+            Err(ContourError::Model { .. })
+        ));
+        let wrong = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/wrong-shape.onnx");
+        match ContourDetector::load(&wrong) {
+            Err(e @ ContourError::InputShape { .. }) => {
+                assert!(e.to_string().contains("[1, 3, 320, 320]"), "{e}")
+            }
+            other => panic!("expected InputShape, got {:?}", other.err()),
+        }
+        let (ok, _, err) = lidarcam(&[
+            "contour",
+            "detect",
+            "--image",
+            "x.png",
+            "--model",
+            wrong.to_str().unwrap(),
+        ]);
+        assert!(!ok && err.contains("expected a [1, 3, 320, 320]"), "{err}");
+    }
+
+    #[test]
+    fn the_shipped_model_finds_outlines_on_fresh_views() {
+        // A seed training never saw (training used 100, validation 200).
+        let dir = tempdir("contour-fresh");
+        write_contour_dataset(&dir, 24, 9001).unwrap();
+        let detector = ContourDetector::load(&default_model_path()).unwrap();
+        let r = evaluate_dataset(&detector, &dir, None).unwrap();
+        println!(
+            "shipped model on 24 fresh views: ODS F {:.3}, OIS F {:.3}, AP {:.3}, MSE {:.4}, Canny ODS F {:.3}",
+            r.ods_f, r.ois_f, r.ap, r.mse, r.canny_ods_f
+        );
+        assert!(r.ods_f > 0.7, "ODS F {:.3}", r.ods_f);
+        assert!(
+            r.ods_f > r.canny_ods_f + 0.1,
+            "{:.3} vs Canny {:.3}",
+            r.ods_f,
+            r.canny_ods_f
+        );
+        assert!(r.mse < 0.0469, "MSE {:.4}", r.mse);
+    }
+
+    #[test]
+    fn any_image_size_maps_back_to_its_pixels() {
+        let detector = ContourDetector::load(&default_model_path()).unwrap();
+        let s = render_contour_sample(9002, 0);
+        let wide =
+            image::imageops::resize(&s.image, 640, 360, image::imageops::FilterType::Triangle);
+        let d = detector.detect(&wide).unwrap();
+        for o in &d.objects {
+            assert!(
+                o.bbox[0] >= 0.0 && o.bbox[2] <= 639.0 && o.bbox[1] >= 0.0 && o.bbox[3] <= 359.0,
+                "{:?}",
+                o.bbox
+            );
+            assert!(
+                o.polygon
+                    .iter()
+                    .all(|p| p[0] >= -0.5 && p[0] <= 639.5 && p[1] >= -0.5 && p[1] <= 359.5)
+            );
+        }
+        let tiny = image::RgbImage::new(3, 2);
+        assert!(detector.detect(&tiny).is_ok());
+        assert!(matches!(
+            detector.detect(&image::RgbImage::new(0, 0)),
+            Err(ContourError::EmptyImage(0, 0))
+        ));
+    }
+}

@@ -6,12 +6,43 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use serde_json::json;
 
-use lidarcam::contour::{LabelOptions, paper_label};
+use lidarcam::contour::detect::default_model_path;
+use lidarcam::contour::{ContourDetector, Detection, LabelOptions, paper_label};
 
 use crate::print_json;
 
 #[derive(Subcommand)]
 pub enum ContourCommand {
+    /// Detect object outlines in an image with the CNN (tract, ONNX).
+    Detect {
+        #[arg(long)]
+        image: PathBuf,
+        /// The ONNX model (default: models/contour.onnx of this repository).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Write an overlay: outlines over the image.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Probability above which a thinned pixel is an outline (default: the ODS threshold
+        /// of the shipped model on its validation set).
+        #[arg(long, default_value_t = 0.2)]
+        threshold: f32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The BSDS boundary benchmark (ODS, OIS, AP) and the paper's MSE on a dataset written by
+    /// `sim contours` (DIR/images, DIR/labels), with a Canny baseline on the same data.
+    Eval {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Use only the first N images.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
     /// The paper's label pipeline on a photo: colour threshold, Canny, morphology, contour
     /// tracing and fill. Writes the outline label (255 on 0) the detector trains on.
     Label {
@@ -56,8 +87,78 @@ fn parse_rgb(s: &str) -> Result<[u8; 3], String> {
     }
 }
 
+fn load_detector(model: Option<PathBuf>) -> Result<ContourDetector> {
+    let path = model.unwrap_or_else(default_model_path);
+    Ok(ContourDetector::load(&path)?)
+}
+
 pub fn run(cmd: ContourCommand) -> Result<()> {
     match cmd {
+        ContourCommand::Detect {
+            image,
+            model,
+            out,
+            threshold,
+            json,
+        } => {
+            let mut detector = load_detector(model)?;
+            detector.threshold = threshold;
+            let img = image::open(&image)
+                .with_context(|| format!("reading the image {}", image.display()))?
+                .to_rgb8();
+            let d = detector.detect(&img)?;
+            if let Some(o) = &out {
+                overlay_contours(&img, &d)
+                    .save(o)
+                    .with_context(|| format!("writing {}", o.display()))?;
+            }
+            if json {
+                print_json(&json!({
+                    "image": image,
+                    "width": img.width(),
+                    "height": img.height(),
+                    "objects": d.objects,
+                    "timings_ms": {"pre": d.timings_ms[0], "inference": d.timings_ms[1], "post": d.timings_ms[2]},
+                }))?;
+            } else {
+                println!(
+                    "{}: {} object(s) in {:.1} ms (pre {:.1}, inference {:.1}, post {:.1})",
+                    image.display(),
+                    d.objects.len(),
+                    d.timings_ms.iter().sum::<f64>(),
+                    d.timings_ms[0],
+                    d.timings_ms[1],
+                    d.timings_ms[2]
+                );
+                for o in &d.objects {
+                    println!("  area {:>8.0} px  bbox {:?}", o.area_px, o.bbox);
+                }
+            }
+        }
+        ContourCommand::Eval {
+            data,
+            model,
+            limit,
+            json,
+        } => {
+            let detector = load_detector(model)?;
+            let report = lidarcam::contour::eval::evaluate_dataset(&detector, &data, limit)?;
+            if json {
+                print_json(&serde_json::to_value(&report)?)?;
+            } else {
+                println!(
+                    "{} images: ODS F {:.3} (threshold {:.2}), OIS F {:.3}, AP {:.3}, MSE {:.4}; Canny ODS F {:.3}; {:.1} ms per image on one thread",
+                    report.images,
+                    report.ods_f,
+                    report.ods_threshold,
+                    report.ois_f,
+                    report.ap,
+                    report.mse,
+                    report.canny_ods_f,
+                    report.ms_per_image
+                );
+            }
+        }
         ContourCommand::Label {
             image,
             out,
@@ -120,4 +221,22 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The image with the detected outlines drawn over it, in yellow.
+fn overlay_contours(img: &image::RgbImage, d: &Detection) -> image::RgbImage {
+    let mut out = img.clone();
+    for o in &d.objects {
+        let n = o.polygon.len();
+        for i in 0..n {
+            let (a, b) = (o.polygon[i], o.polygon[(i + 1) % n]);
+            imageproc::drawing::draw_line_segment_mut(
+                &mut out,
+                (a[0], a[1]),
+                (b[0], b[1]),
+                image::Rgb([255, 230, 0]),
+            );
+        }
+    }
+    out
 }

@@ -115,7 +115,7 @@ pub fn outline_of(region: &GrayImage) -> GrayImage {
 
 /// Fills every outer contour of `mask` enclosing at least `min_area` pixels (holes included)
 /// and describes each as a [`Region`].
-fn fill_outer_contours(mask: &GrayImage, min_area: f64) -> (GrayImage, Vec<Region>) {
+pub(crate) fn fill_outer_contours(mask: &GrayImage, min_area: f64) -> (GrayImage, Vec<Region>) {
     let (w, h) = mask.dimensions();
     // imageproc takes a region touching the image's first row or column for a hole: trace on
     // a copy with a one-pixel empty frame, then shift back.

@@ -1,6 +1,10 @@
 //! Object contours in camera images: the paper's label pipeline for users' own photos
-//! ([`label`]); the CNN detector and its evaluation come next (issue 4).
+//! ([`label`]) and the CNN detector run by tract ([`detect`]).
 
+pub mod detect;
+pub mod eval;
 pub mod label;
+
+pub use detect::{ContourDetector, ContourError, DetectedObject, Detection};
 
 pub use label::{LabelOptions, LabelResult, Region, paper_label};

@@ -492,9 +492,7 @@ impl<R: Read + Seek> McapReader<R> {
                 };
                 let plausible = match &record {
                     Record::Chunk { header, data } => {
-                        mcap::read::ChunkReader::new(header.clone(), data)
-                            .map(|r| r.into_iter().all(|x| x.is_ok()))
-                            .unwrap_or(false)
+                        matches!(chunk_records(header, data), Ok((_, None)))
                     }
                     Record::Message { header, .. } => {
                         self.channels.contains_key(&header.channel_id)

@@ -1,0 +1,266 @@
+//! The contour detector: the encoder-decoder in `models/contour.onnx`, run by tract.
+//!
+//! Per image: resize to the model's 320x320 (bilinear), normalise, run, then thin the
+//! probability map by non-maximum suppression across the edge direction, threshold, close
+//! small gaps and trace every closed outline into a polygon with its area and bounding box, in
+//! the original image's pixels. The model is loaded and optimised once; `detect` takes `&self`.
+
+use std::path::{Path, PathBuf};
+
+use image::{GrayImage, Luma, RgbImage};
+use imageproc::distance_transform::Norm;
+use imageproc::morphology::close;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::infer::Factoid;
+
+use crate::contour::label::{Region, fill_outer_contours};
+
+/// The model's input side.
+pub const MODEL_SIZE: usize = 320;
+/// Normalisation the model was trained with (`models/train_contour.py`).
+pub const MEAN: [f32; 3] = [0.5, 0.5, 0.5];
+pub const STD: [f32; 3] = [0.25, 0.25, 0.25];
+
+/// The model shipped in the repository.
+pub fn default_model_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/contour.onnx")
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ContourError {
+    #[error("{path}: cannot load the ONNX model: {message}")]
+    Model { path: PathBuf, message: String },
+    #[error(
+        "{path}: the model takes {found}, expected a [1, 3, {MODEL_SIZE}, {MODEL_SIZE}] f32 image"
+    )]
+    InputShape { path: PathBuf, found: String },
+    #[error("inference failed: {0}")]
+    Run(String),
+    #[error("the image is empty ({0}x{1})")]
+    EmptyImage(u32, u32),
+}
+
+type Plan = std::sync::Arc<TypedSimplePlan>;
+
+/// A loaded, optimised detector.
+pub struct ContourDetector {
+    plan: Plan,
+    /// Probability above which a thinned pixel is an outline. Default 0.2: the shipped model's
+    /// best single threshold (ODS) on its validation set (seed 200), not on the test set.
+    pub threshold: f32,
+    /// Regions smaller than this (model pixels) are dropped.
+    pub min_area: f64,
+}
+
+/// One detected object: its outline polygon and size, in the input image's pixels.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DetectedObject {
+    pub polygon: Vec<[f32; 2]>,
+    pub area_px: f64,
+    /// `[x_min, y_min, x_max, y_max]`.
+    pub bbox: [f32; 4],
+}
+
+/// What `detect` returns.
+pub struct Detection {
+    /// The model's probability map, 320x320, row-major.
+    pub probability: Vec<f32>,
+    /// Thinned outline pixels over the threshold, 320x320 (255 on 0).
+    pub edges: GrayImage,
+    pub objects: Vec<DetectedObject>,
+    /// Milliseconds in pre-processing, inference and post-processing.
+    pub timings_ms: [f64; 3],
+}
+
+impl ContourDetector {
+    pub fn load(path: &Path) -> Result<ContourDetector, ContourError> {
+        let model_err = |e: TractError| ContourError::Model {
+            path: path.to_path_buf(),
+            message: format!("{e:#}"),
+        };
+        if !path.is_file() {
+            return Err(ContourError::Model {
+                path: path.to_path_buf(),
+                message: "no such file".into(),
+            });
+        }
+        let model = tract_onnx::onnx().model_for_path(path).map_err(model_err)?;
+        // Check the declared input before pinning it: a wrong model gets a clear message.
+        let fact = model.input_fact(0).map_err(model_err)?;
+        let shape = fact.shape.concretize().map(|d| {
+            d.iter()
+                .map(|x| x.to_i64().unwrap_or(-1))
+                .collect::<Vec<_>>()
+        });
+        let expected = [1, 3, MODEL_SIZE as i64, MODEL_SIZE as i64];
+        let wrong = shape.as_ref().is_some_and(|s| {
+            s.len() != 4 || s.iter().zip(expected).any(|(a, b)| *a != b && *a >= 0)
+        });
+        if wrong {
+            return Err(ContourError::InputShape {
+                path: path.to_path_buf(),
+                found: format!("{:?}", shape.unwrap_or_default()),
+            });
+        }
+        let plan = model
+            .with_input_fact(0, f32::fact([1, 3, MODEL_SIZE, MODEL_SIZE]).into())
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .map_err(model_err)?;
+        Ok(ContourDetector {
+            plan,
+            threshold: 0.2,
+            min_area: 30.0,
+        })
+    }
+
+    /// The probability map of `img` (any size; resized to the model's input).
+    pub fn probability(&self, img: &RgbImage) -> Result<(Vec<f32>, [f64; 2]), ContourError> {
+        let (w, h) = img.dimensions();
+        if w == 0 || h == 0 {
+            return Err(ContourError::EmptyImage(w, h));
+        }
+        let t0 = std::time::Instant::now();
+        let resized = if (w as usize, h as usize) == (MODEL_SIZE, MODEL_SIZE) {
+            img.clone()
+        } else {
+            image::imageops::resize(
+                img,
+                MODEL_SIZE as u32,
+                MODEL_SIZE as u32,
+                image::imageops::FilterType::Triangle,
+            )
+        };
+        let n = MODEL_SIZE * MODEL_SIZE;
+        let mut data = vec![0f32; 3 * n];
+        for (i, p) in resized.pixels().enumerate() {
+            for c in 0..3 {
+                data[c * n + i] = (p.0[c] as f32 / 255.0 - MEAN[c]) / STD[c];
+            }
+        }
+        let input = Tensor::from_shape(&[1, 3, MODEL_SIZE, MODEL_SIZE], &data)
+            .map_err(|e| ContourError::Run(e.to_string()))?;
+        let pre = t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = std::time::Instant::now();
+        let out = self
+            .plan
+            .run(tvec!(input.into()))
+            .map_err(|e| ContourError::Run(format!("{e:#}")))?;
+        let view = out[0]
+            .to_plain_array_view::<f32>()
+            .map_err(|e| ContourError::Run(e.to_string()))?;
+        if view.len() != n {
+            return Err(ContourError::Run(format!(
+                "the model returned {} values, expected {n}",
+                view.len()
+            )));
+        }
+        let prob: Vec<f32> = view.iter().copied().collect();
+        Ok((prob, [pre, t1.elapsed().as_secs_f64() * 1e3]))
+    }
+
+    /// Outlines and objects of `img`.
+    pub fn detect(&self, img: &RgbImage) -> Result<Detection, ContourError> {
+        let (probability, [pre, run]) = self.probability(img)?;
+        let t2 = std::time::Instant::now();
+        let thin = thin_edges(&probability, MODEL_SIZE, MODEL_SIZE, self.threshold);
+        let edges = threshold_map(&thin, MODEL_SIZE, MODEL_SIZE, self.threshold);
+        // Close one-pixel gaps so outlines trace as closed curves, then fill and trace.
+        let closed = close(&edges, Norm::LInf, 1);
+        let (filled, regions) = fill_outer_contours(&closed, self.min_area);
+        drop(filled);
+        let (sx, sy) = (
+            img.width() as f32 / MODEL_SIZE as f32,
+            img.height() as f32 / MODEL_SIZE as f32,
+        );
+        let objects = regions
+            .into_iter()
+            .map(|r: Region| DetectedObject {
+                polygon: r
+                    .polygon
+                    .iter()
+                    .map(|p| {
+                        [
+                            (p[0] as f32 + 0.5) * sx - 0.5,
+                            (p[1] as f32 + 0.5) * sy - 0.5,
+                        ]
+                    })
+                    .collect(),
+                area_px: r.area * (sx * sy) as f64,
+                bbox: [
+                    r.bbox[0] as f32 * sx,
+                    r.bbox[1] as f32 * sy,
+                    (r.bbox[2] + 1) as f32 * sx - 1.0,
+                    (r.bbox[3] + 1) as f32 * sy - 1.0,
+                ],
+            })
+            .collect();
+        Ok(Detection {
+            probability,
+            edges,
+            objects,
+            timings_ms: [pre, run, t2.elapsed().as_secs_f64() * 1e3],
+        })
+    }
+}
+
+/// Non-maximum suppression of an edge probability map: a pixel survives only if it is not
+/// below its two neighbours across the edge. The across direction comes from the Hessian of a
+/// 3x3-smoothed map (the map's ridges run along the outlines): the eigenvector of its most
+/// negative eigenvalue, rounded to one of eight neighbours. Pixels below `min` are left out
+/// (and cost nothing), so detection at one threshold only pays for its candidates.
+pub fn thin_edges(p: &[f32], w: usize, h: usize, min: f32) -> Vec<f32> {
+    let (wi, hi) = (w as isize, h as isize);
+    let at = |x: isize, y: isize| -> f32 {
+        p[y.clamp(0, hi - 1) as usize * w + x.clamp(0, wi - 1) as usize]
+    };
+    // The 1-2-1 smoothed map at one pixel.
+    let smooth = |x: isize, y: isize| -> f32 {
+        let row = |yy: isize| at(x - 1, yy) + 2.0 * at(x, yy) + at(x + 1, yy);
+        (row(y - 1) + 2.0 * row(y) + row(y + 1)) / 16.0
+    };
+    let mut out = vec![0f32; w * h];
+    for y in 0..hi {
+        for x in 0..wi {
+            let v = p[y as usize * w + x as usize];
+            if v < min || v <= 0.0 {
+                continue;
+            }
+            let mut s = [[0f32; 3]; 3];
+            for (j, row) in s.iter_mut().enumerate() {
+                for (i, cell) in row.iter_mut().enumerate() {
+                    *cell = smooth(x + i as isize - 1, y + j as isize - 1);
+                }
+            }
+            let dxx = s[1][2] - 2.0 * s[1][1] + s[1][0];
+            let dyy = s[2][1] - 2.0 * s[1][1] + s[0][1];
+            let dxy = (s[2][2] - s[0][2] - s[2][0] + s[0][0]) / 4.0;
+            // Eigen-direction of the Hessian; pick the one of the smaller eigenvalue.
+            let angle = 0.5 * (2.0 * dxy).atan2(dxx - dyy);
+            let (c, sn) = (angle.cos(), angle.sin());
+            let along = dxx * c * c + 2.0 * dxy * c * sn + dyy * sn * sn;
+            let across = if along < (dxx + dyy) - along {
+                angle
+            } else {
+                angle + std::f32::consts::FRAC_PI_2
+            };
+            let (ox, oy) = (across.cos().round() as isize, across.sin().round() as isize);
+            let (ox, oy) = if ox == 0 && oy == 0 { (1, 0) } else { (ox, oy) };
+            if v >= at(x + ox, y + oy) && v >= at(x - ox, y - oy) {
+                out[y as usize * w + x as usize] = v;
+            }
+        }
+    }
+    out
+}
+
+/// 255 where `p >= t`, 0 elsewhere.
+pub fn threshold_map(p: &[f32], w: usize, h: usize, t: f32) -> GrayImage {
+    let mut img = GrayImage::new(w as u32, h as u32);
+    for (i, v) in p.iter().enumerate() {
+        if *v >= t {
+            img.put_pixel((i % w) as u32, (i / w) as u32, Luma([255]));
+        }
+    }
+    img
+}
