@@ -683,6 +683,8 @@ fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
         ),
         chunk_record(40, "", &chunk_record(10, "", &[0; 10])), // a chunk inside a chunk
         chunk_record(1000, "lz4", &[1, 2, 3, 4]),
+        // Found by fuzzing: a truncated attachment record made `mcap`'s parser panic.
+        [vec![0x09], 12u64.to_le_bytes().to_vec(), vec![0u8; 12]].concat(),
     ] {
         // The bad chunk goes right after the header record; the good chunks follow.
         let header_len = 8 + 9 + u64::from_le_bytes(bytes[9..17].try_into().unwrap()) as usize;
@@ -693,7 +695,9 @@ fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
         std::fs::write(&path, &spliced).unwrap();
         let (back, reader) = read_scans(&path);
         assert_eq!(back.len(), original.len(), "every good chunk still read");
-        assert_eq!(reader.damage().len(), 1, "{:?}", reader.damage());
-        assert_eq!(reader.damage()[0].offset as usize, header_len);
+        assert_eq!(reader.damage().len(), damaged, "{:?}", reader.damage());
+        if damaged > 0 {
+            assert_eq!(reader.damage()[0].offset as usize, header_len);
+        }
     }
 }

@@ -390,7 +390,9 @@ impl<R: Read + Seek> McapReader<R> {
 
     /// Interprets one top-level record. `Err` means the record is damaged.
     fn take_record(&mut self, opcode: u8, body: &[u8]) -> Result<bool, String> {
-        let record = mcap::read::parse_record(opcode, body).map_err(|e| e.to_string())?;
+        let Some(record) = parse_needed(opcode, body)? else {
+            return Ok(true); // a record kind messages do not need (attachments, indexes...)
+        };
         match record {
             Record::Chunk { header, data } => {
                 let (inner, error) = chunk_records(&header, &data)?;
@@ -487,7 +489,7 @@ impl<R: Read + Seek> McapReader<R> {
                 let Ok(Some((op, body))) = self.read_record(at) else {
                     continue;
                 };
-                let Ok(record) = mcap::read::parse_record(op, &body) else {
+                let Ok(Some(record)) = parse_needed(op, &body) else {
                     continue;
                 };
                 let plausible = match &record {
@@ -553,6 +555,24 @@ impl<R: Read + Seek> Iterator for McapReader<R> {
     type Item = LogMessage;
     fn next(&mut self) -> Option<LogMessage> {
         self.next_message()
+    }
+}
+
+/// Parses the record kinds reading messages needs (header, footer, schema, channel, message,
+/// chunk, data end); `None` for the others, which are skipped unparsed: `mcap`'s parser panics
+/// on some malformed attachment records (found by fuzzing), and nothing here needs them.
+fn parse_needed(opcode: u8, body: &[u8]) -> Result<Option<Record<'_>>, String> {
+    match opcode {
+        op::HEADER
+        | op::FOOTER
+        | op::SCHEMA
+        | op::CHANNEL
+        | op::MESSAGE
+        | op::CHUNK
+        | op::DATA_END => mcap::read::parse_record(opcode, body)
+            .map(Some)
+            .map_err(|e| e.to_string()),
+        _ => Ok(None),
     }
 }
 
@@ -629,8 +649,9 @@ fn chunk_records(
                 Some(format!("chunk nested in a chunk at chunk byte {pos}")),
             ));
         }
-        match mcap::read::parse_record(opcode, body) {
-            Ok(r) => records.push(r.into_owned()),
+        match parse_needed(opcode, body) {
+            Ok(Some(r)) => records.push(r.into_owned()),
+            Ok(None) => {}
             Err(e) => return Ok((records, Some(format!("record at chunk byte {pos}: {e}")))),
         }
         pos += 9 + len as usize;
