@@ -675,16 +675,23 @@ fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
     let original = scans(6, 7);
     write_log(&good, &original, 3);
     let bytes = std::fs::read(&good).unwrap();
-    for bad_chunk in [
-        chunk_record(
-            7_161_677_110_969_594_951,
-            "zstd",
-            &[0x28, 0xB5, 0x2F, 0xFD, 0, 0],
+    for (bad_chunk, damaged) in [
+        (
+            chunk_record(
+                7_161_677_110_969_594_951,
+                "zstd",
+                &[0x28, 0xB5, 0x2F, 0xFD, 0, 0],
+            ),
+            1,
         ),
-        chunk_record(40, "", &chunk_record(10, "", &[0; 10])), // a chunk inside a chunk
-        chunk_record(1000, "lz4", &[1, 2, 3, 4]),
-        // Found by fuzzing: a truncated attachment record made `mcap`'s parser panic.
-        [vec![0x09], 12u64.to_le_bytes().to_vec(), vec![0u8; 12]].concat(),
+        (chunk_record(40, "", &chunk_record(10, "", &[0; 10])), 1), // a chunk in a chunk
+        (chunk_record(1000, "lz4", &[1, 2, 3, 4]), 1),
+        // Found by fuzzing: a truncated attachment record made `mcap`'s parser panic. Logs
+        // need no attachments: it is skipped whole.
+        (
+            [vec![0x09], 12u64.to_le_bytes().to_vec(), vec![0u8; 12]].concat(),
+            0,
+        ),
     ] {
         // The bad chunk goes right after the header record; the good chunks follow.
         let header_len = 8 + 9 + u64::from_le_bytes(bytes[9..17].try_into().unwrap()) as usize;
