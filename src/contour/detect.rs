@@ -167,8 +167,8 @@ impl ContourDetector {
         let edges = threshold_map(&thin, MODEL_SIZE, MODEL_SIZE, self.threshold);
         // Close one-pixel gaps so outlines trace as closed curves, then fill and trace.
         let closed = close(&edges, Norm::LInf, 1);
-        let (filled, regions) = fill_outer_contours(&closed, self.min_area);
-        drop(filled);
+        let (filled, mut regions) = fill_outer_contours(&closed, self.min_area);
+        regions.extend(border_cut_regions(&closed, &filled, self.min_area));
         let (sx, sy) = (
             img.width() as f32 / MODEL_SIZE as f32,
             img.height() as f32 / MODEL_SIZE as f32,
@@ -204,10 +204,80 @@ impl ContourDetector {
     }
 }
 
+/// Objects cut by the image border: their outline is open, so it encloses nothing. The image
+/// frame closes it: a connected stretch of pixels that are neither outline nor a closed region
+/// and that touches exactly one side of the frame, is not too large, is an object cut by that
+/// side (the floor and the walls touch two sides or more). Its region is the stretch plus the
+/// outline pixels around it. Objects cut by two sides (in a corner) are not recovered.
+fn border_cut_regions(edges: &GrayImage, filled: &GrayImage, min_area: f64) -> Vec<Region> {
+    use imageproc::region_labelling::{Connectivity, connected_components};
+    let (w, h) = edges.dimensions();
+    let mut free = GrayImage::new(w, h);
+    for (x, y, p) in free.enumerate_pixels_mut() {
+        if edges.get_pixel(x, y)[0] == 0 && filled.get_pixel(x, y)[0] == 0 {
+            p[0] = 255;
+        }
+    }
+    let labels = connected_components(&free, Connectivity::Four, Luma([0u8]));
+    let count = labels.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
+    // Per component, in one pass: its pixels and which sides (left, right, top, bottom) it
+    // touches.
+    let mut members: Vec<Vec<(u32, u32)>> = vec![Vec::new(); count + 1];
+    let mut sides = vec![[false; 4]; count + 1];
+    for (x, y, l) in labels.enumerate_pixels() {
+        let l = l[0] as usize;
+        if l == 0 {
+            continue;
+        }
+        members[l].push((x, y));
+        let s = &mut sides[l];
+        s[0] |= x == 0;
+        s[1] |= x == w - 1;
+        s[2] |= y == 0;
+        s[3] |= y == h - 1;
+    }
+    let mut out = Vec::new();
+    for l in 1..=count {
+        let n = members[l].len();
+        let touched = sides[l].iter().filter(|&&t| t).count();
+        if touched != 1 || (n as f64) < min_area || n * 3 > (w * h) as usize {
+            continue;
+        }
+        // The stretch and the outline pixels next to it.
+        let mut mask = GrayImage::new(w, h);
+        for &(x, y) in &members[l] {
+            mask.put_pixel(x, y, Luma([255]));
+            for (dx, dy) in [
+                (-1i64, 0i64),
+                (1, 0),
+                (0, -1),
+                (0, 1),
+                (-1, -1),
+                (1, 1),
+                (-1, 1),
+                (1, -1),
+            ] {
+                let (u, v) = (x as i64 + dx, y as i64 + dy);
+                if u >= 0
+                    && v >= 0
+                    && u < w as i64
+                    && v < h as i64
+                    && edges.get_pixel(u as u32, v as u32)[0] > 0
+                {
+                    mask.put_pixel(u as u32, v as u32, Luma([255]));
+                }
+            }
+        }
+        out.extend(fill_outer_contours(&mask, min_area).1);
+    }
+    out
+}
+
 /// Non-maximum suppression of an edge probability map: a pixel survives only if it is not
 /// below its two neighbours across the edge. The across direction comes from the Hessian of a
-/// 3x3-smoothed map (the map's ridges run along the outlines): the eigenvector of its most
-/// negative eigenvalue, rounded to one of eight neighbours. Pixels below `min` are left out
+/// 3x3-smoothed map (the map's ridges run along the outlines): the eigenvector of its eigenvalue
+/// of largest magnitude (strongly negative on a ridge's crest, positive on its flanks, near zero
+/// along it), rounded to one of eight neighbours. Pixels below `min` are left out
 /// (and cost nothing), so detection at one threshold only pays for its candidates.
 pub fn thin_edges(p: &[f32], w: usize, h: usize, min: f32) -> Vec<f32> {
     let (wi, hi) = (w as isize, h as isize);
@@ -235,11 +305,13 @@ pub fn thin_edges(p: &[f32], w: usize, h: usize, min: f32) -> Vec<f32> {
             let dxx = s[1][2] - 2.0 * s[1][1] + s[1][0];
             let dyy = s[2][1] - 2.0 * s[1][1] + s[0][1];
             let dxy = (s[2][2] - s[0][2] - s[2][0] + s[0][0]) / 4.0;
-            // Eigen-direction of the Hessian; pick the one of the smaller eigenvalue.
+            // Eigen-directions of the Hessian; across the ridge is the one whose eigenvalue has
+            // the larger magnitude.
             let angle = 0.5 * (2.0 * dxy).atan2(dxx - dyy);
             let (c, sn) = (angle.cos(), angle.sin());
-            let along = dxx * c * c + 2.0 * dxy * c * sn + dyy * sn * sn;
-            let across = if along < (dxx + dyy) - along {
+            let first = dxx * c * c + 2.0 * dxy * c * sn + dyy * sn * sn;
+            let second = (dxx + dyy) - first;
+            let across = if first.abs() >= second.abs() {
                 angle
             } else {
                 angle + std::f32::consts::FRAC_PI_2
@@ -263,4 +335,47 @@ pub fn threshold_map(p: &[f32], w: usize, h: usize, t: f32) -> GrayImage {
         }
     }
     img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_outline_cut_by_the_border_is_closed_by_it() {
+        // A U open at the bottom border: the object's sides and top, the floor around it.
+        let mut edges = GrayImage::new(100, 80);
+        for y in 40..80 {
+            edges.put_pixel(30, y, Luma([255]));
+            edges.put_pixel(60, y, Luma([255]));
+        }
+        for x in 30..=60 {
+            edges.put_pixel(x, 40, Luma([255]));
+        }
+        // Either the traced curve closes along the border or the frame closes it: one region,
+        // the U and what it holds.
+        let (filled, mut regions) = fill_outer_contours(&edges, 30.0);
+        regions.extend(border_cut_regions(&edges, &filled, 30.0));
+        assert_eq!(regions.len(), 1, "{regions:?}");
+        let r = &regions[0];
+        assert_eq!(r.bbox, [30, 40, 60, 79]);
+        assert!((r.area - 30.0 * 39.0).abs() < 80.0, "{}", r.area);
+    }
+
+    #[test]
+    fn thinning_keeps_the_ridge_of_a_blurred_line() {
+        let (w, h) = (40usize, 30usize);
+        let mut p = vec![0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let d = y as f32 - 15.0;
+                p[y * w + x] = (-d * d / 4.0).exp();
+            }
+        }
+        let thin = thin_edges(&p, w, h, 0.1);
+        for x in 2..w - 2 {
+            let kept: Vec<usize> = (0..h).filter(|&y| thin[y * w + x] > 0.0).collect();
+            assert_eq!(kept, vec![15], "column {x}");
+        }
+    }
 }

@@ -131,8 +131,9 @@ pub(crate) fn fill_outer_contours(mask: &GrayImage, min_area: f64) -> (GrayImage
         if c.border_type != BorderType::Outer {
             continue;
         }
-        // A region of one or two pixels' width traces to fewer than 3 distinct points.
-        let area = shoelace(&c.points).max(c.points.len() as f64);
+        // An open curve traces out and back and encloses nothing: it is not a region (the
+        // detector closes curves cut by the image border separately).
+        let area = shoelace(&c.points);
         if area < min_area {
             continue;
         }
