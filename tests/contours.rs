@@ -245,3 +245,53 @@ mod detector {
         ));
     }
 }
+
+#[test]
+fn contour_detect_and_eval_commands_print_their_fields() {
+    let dir = tempdir("contour-cli-detect");
+    write_contour_dataset(&dir, 3, 9003).unwrap();
+    let overlay = dir.join("overlay.png");
+    let img = dir.join("images/0000.png");
+    let (ok, out, err) = lidarcam(&[
+        "contour",
+        "detect",
+        "--image",
+        img.to_str().unwrap(),
+        "--out",
+        overlay.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for key in ["objects", "timings_ms", "width", "height"] {
+        assert!(v.get(key).is_some(), "{key}");
+    }
+    for o in v["objects"].as_array().unwrap() {
+        for key in ["polygon", "area_px", "bbox"] {
+            assert!(o.get(key).is_some(), "{key}");
+        }
+    }
+    assert_eq!(image::open(&overlay).unwrap().width(), SIZE);
+    let (ok, out, err) = lidarcam(&["contour", "eval", "--data", dir.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for key in [
+        "ods_f",
+        "ois_f",
+        "ap",
+        "mse",
+        "canny_ods_f",
+        "images",
+        "ms_per_image",
+    ] {
+        assert!(v[key].is_number(), "{key}: {v}");
+    }
+    assert_eq!(v["images"], 3);
+    let (ok, _, err) = lidarcam(&[
+        "contour",
+        "eval",
+        "--data",
+        tempdir("contour-empty").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("images"), "{err}");
+}
