@@ -145,9 +145,10 @@ fn the_typical_mode_is_chosen_when_decodable() {
 #[test]
 fn junk_and_dropped_bytes_are_resynchronised_and_counted() {
     let faults = Faults {
-        // About 3 bursts of junk a second, and one byte in 5000 lost.
+        // About 10 bursts of junk a second (the emulator writes every 5 ms), and one byte in
+        // 1000 lost: about 10 a second, so a second of scans is sure to see both.
         junk_rate: 0.05,
-        drop_rate: 0.0002,
+        drop_rate: 0.001,
         ..Faults::default()
     };
     for mode in ["Standard", "Express"] {
