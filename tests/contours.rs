@@ -267,7 +267,7 @@ fn contour_detect_and_eval_commands_print_their_fields() {
         assert!(v.get(key).is_some(), "{key}");
     }
     for o in v["objects"].as_array().unwrap() {
-        for key in ["polygon", "area_px", "bbox"] {
+        for key in ["polygon", "area_px", "bbox", "closed"] {
             assert!(o.get(key).is_some(), "{key}");
         }
     }

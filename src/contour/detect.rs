@@ -59,6 +59,8 @@ pub struct DetectedObject {
     pub area_px: f64,
     /// `[x_min, y_min, x_max, y_max]`.
     pub bbox: [f32; 4],
+    /// Whether the outline closes (false: an open curve, `area_px` half its pixel count).
+    pub closed: bool,
 }
 
 /// What `detect` returns.
@@ -165,10 +167,11 @@ impl ContourDetector {
         let t2 = std::time::Instant::now();
         let thin = thin_edges(&probability, MODEL_SIZE, MODEL_SIZE, self.threshold);
         let edges = threshold_map(&thin, MODEL_SIZE, MODEL_SIZE, self.threshold);
-        // Close one-pixel gaps so outlines trace as closed curves, then fill and trace.
-        let closed = close(&edges, Norm::LInf, 1);
-        let (filled, mut regions) = fill_outer_contours(&closed, self.min_area);
-        regions.extend(border_cut_regions(&closed, &filled, self.min_area));
+        // Close gaps of up to two pixels so outlines trace as closed curves, then fill and trace.
+        let closed = close(&edges, Norm::LInf, 2);
+        let (filled, regions) = fill_outer_contours(&closed, self.min_area);
+        let regions =
+            with_border_cut_regions(regions, border_cut_regions(&closed, &filled, self.min_area));
         let (sx, sy) = (
             img.width() as f32 / MODEL_SIZE as f32,
             img.height() as f32 / MODEL_SIZE as f32,
@@ -193,6 +196,7 @@ impl ContourDetector {
                     (r.bbox[2] + 1) as f32 * sx - 1.0,
                     (r.bbox[3] + 1) as f32 * sy - 1.0,
                 ],
+                closed: r.closed,
             })
             .collect();
         Ok(Detection {
@@ -204,11 +208,21 @@ impl ContourDetector {
     }
 }
 
+/// Adds the frame-closed regions, dropping the open curves they replace.
+fn with_border_cut_regions(mut regions: Vec<Region>, border: Vec<Region>) -> Vec<Region> {
+    let inside =
+        |a: &[i32; 4], b: &[i32; 4]| a[0] >= b[0] && a[1] >= b[1] && a[2] <= b[2] && a[3] <= b[3];
+    regions.retain(|r| r.closed || !border.iter().any(|b| inside(&r.bbox, &b.bbox)));
+    regions.extend(border);
+    regions
+}
+
 /// Objects cut by the image border: their outline is open, so it encloses nothing. The image
 /// frame closes it: a connected stretch of pixels that are neither outline nor a closed region
-/// and that touches exactly one side of the frame, is not too large, is an object cut by that
-/// side (the floor and the walls touch two sides or more). Its region is the stretch plus the
-/// outline pixels around it. Objects cut by two sides (in a corner) are not recovered.
+/// is an object cut by the frame when it touches one side and is under a third of the image,
+/// or two adjacent sides (a corner) and is under a tenth; the floor and the walls touch
+/// opposite sides or three, and are larger. Its region is the stretch plus the outline pixels
+/// around it.
 fn border_cut_regions(edges: &GrayImage, filled: &GrayImage, min_area: f64) -> Vec<Region> {
     use imageproc::region_labelling::{Connectivity, connected_components};
     let (w, h) = edges.dimensions();
@@ -239,8 +253,15 @@ fn border_cut_regions(edges: &GrayImage, filled: &GrayImage, min_area: f64) -> V
     let mut out = Vec::new();
     for l in 1..=count {
         let n = members[l].len();
+        let [left, right, top, bottom] = sides[l];
         let touched = sides[l].iter().filter(|&&t| t).count();
-        if touched != 1 || (n as f64) < min_area || n * 3 > (w * h) as usize {
+        let corner = touched == 2 && (left || right) && (top || bottom);
+        let object = match touched {
+            1 => n * 3 <= (w * h) as usize,
+            2 if corner => n * 10 <= (w * h) as usize,
+            _ => false,
+        };
+        if !object || (n as f64) < min_area {
             continue;
         }
         // The stretch and the outline pixels next to it.
@@ -354,12 +375,28 @@ mod tests {
         }
         // Either the traced curve closes along the border or the frame closes it: one region,
         // the U and what it holds.
-        let (filled, mut regions) = fill_outer_contours(&edges, 30.0);
-        regions.extend(border_cut_regions(&edges, &filled, 30.0));
+        let (filled, regions) = fill_outer_contours(&edges, 30.0);
+        let regions = with_border_cut_regions(regions, border_cut_regions(&edges, &filled, 30.0));
         assert_eq!(regions.len(), 1, "{regions:?}");
         let r = &regions[0];
         assert_eq!(r.bbox, [30, 40, 60, 79]);
         assert!((r.area - 30.0 * 39.0).abs() < 80.0, "{}", r.area);
+    }
+
+    #[test]
+    fn an_outline_cut_by_a_corner_is_closed_by_it() {
+        // An L in the top-right corner: the object's left side and bottom.
+        let mut edges = GrayImage::new(100, 80);
+        for y in 0..=20 {
+            edges.put_pixel(75, y, Luma([255]));
+        }
+        for x in 75..100 {
+            edges.put_pixel(x, 20, Luma([255]));
+        }
+        let (filled, regions) = fill_outer_contours(&edges, 30.0);
+        let regions = with_border_cut_regions(regions, border_cut_regions(&edges, &filled, 30.0));
+        assert_eq!(regions.len(), 1, "{regions:?}");
+        assert_eq!(regions[0].bbox, [75, 0, 99, 20]);
     }
 
     #[test]

@@ -60,6 +60,8 @@ pub struct Region {
     pub area: f64,
     /// `[x_min, y_min, x_max, y_max]`, inclusive.
     pub bbox: [i32; 4],
+    /// Whether the outline encloses its area (false: an open curve, `area` its pixels / 2).
+    pub closed: bool,
 }
 
 /// The pipeline's products.
@@ -131,9 +133,11 @@ pub(crate) fn fill_outer_contours(mask: &GrayImage, min_area: f64) -> (GrayImage
         if c.border_type != BorderType::Outer {
             continue;
         }
-        // An open curve traces out and back and encloses nothing: it is not a region (the
-        // detector closes curves cut by the image border separately).
-        let area = shoelace(&c.points);
+        // An open curve traces out and back and encloses nothing; it still counts (as its
+        // pixels) so that an outline with a gap is reported, not lost.
+        let enclosed = shoelace(&c.points);
+        let closed = enclosed >= c.points.len() as f64 / 2.0;
+        let area = enclosed.max(c.points.len() as f64 / 2.0);
         if area < min_area {
             continue;
         }
@@ -160,6 +164,7 @@ pub(crate) fn fill_outer_contours(mask: &GrayImage, min_area: f64) -> (GrayImage
                 xs.max().unwrap_or(0),
                 ys.max().unwrap_or(0),
             ],
+            closed,
         });
     }
     (filled, regions)
