@@ -170,19 +170,7 @@ impl LogWriter {
         msg: &M,
     ) -> Result<(), LogError> {
         let channel_id = self.channel::<M>(topic)?;
-        let seq = self.sequences.entry(channel_id).or_insert(0);
-        *seq += 1;
-        let header = MessageHeader {
-            channel_id,
-            sequence: *seq,
-            log_time: log_time_ns,
-            publish_time: log_time_ns,
-        };
-        let data = msg.to_cdr();
-        self.writer()
-            .write_to_known_channel(&header, &data)
-            .map_err(|e| self.mcap_err(e))?;
-        self.messages += 1;
+        self.write_raw(channel_id, log_time_ns, &msg.to_cdr())?;
         if self.last_flush.elapsed() >= self.flush_interval {
             self.flush()?;
         }
@@ -207,6 +195,17 @@ impl LogWriter {
                 id
             }
         };
+        let data = serde_json::to_vec(value).expect("JSON values serialise");
+        self.write_raw(channel_id, log_time_ns, &data)
+    }
+
+    /// Writes `data` on a known channel with the channel's next sequence number.
+    fn write_raw(
+        &mut self,
+        channel_id: u16,
+        log_time_ns: u64,
+        data: &[u8],
+    ) -> Result<(), LogError> {
         let seq = self.sequences.entry(channel_id).or_insert(0);
         *seq += 1;
         let header = MessageHeader {
@@ -215,9 +214,8 @@ impl LogWriter {
             log_time: log_time_ns,
             publish_time: log_time_ns,
         };
-        let data = serde_json::to_vec(value).expect("JSON values serialise");
         self.writer()
-            .write_to_known_channel(&header, &data)
+            .write_to_known_channel(&header, data)
             .map_err(|e| self.mcap_err(e))?;
         self.messages += 1;
         Ok(())

@@ -369,34 +369,33 @@ pub fn record(
 
     let mut images = 0u64;
     let frames: Vec<String> = rig.lidars.iter().map(|l| l.name.clone()).collect();
+    let mut write_item = |item: Item| -> Result<(), LogError> {
+        match item {
+            Item::Scan(i, scan) => {
+                let msg = scan_to_msg(&scan, &frames[i]);
+                writer.write(&reports[i].topic, nanos(scan.stamp), &msg)?;
+                reports[i].scans_recorded += 1;
+            }
+            Item::Image(i, stamp, msg) => {
+                writer.write(&camera_topics[i], nanos(stamp), &msg)?;
+                images += 1;
+            }
+        }
+        Ok(())
+    };
     loop {
         if config.duration.is_some_and(|d| start.elapsed() >= d) {
             stop.store(true, Ordering::SeqCst);
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(Item::Scan(i, scan)) => {
-                let msg = scan_to_msg(&scan, &frames[i]);
-                writer.write(&reports[i].topic, nanos(scan.stamp), &msg)?;
-                reports[i].scans_recorded += 1;
-            }
-            Ok(Item::Image(i, stamp, msg)) => {
-                writer.write(&camera_topics[i], nanos(stamp), &msg)?;
-                images += 1;
-            }
+            Ok(item) => write_item(item)?,
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
         if stop.load(Ordering::SeqCst) && threads.iter().all(|(_, t)| t.is_finished()) {
             // Drain what is queued, then stop.
             while let Ok(item) = rx.try_recv() {
-                if let Item::Scan(i, scan) = item {
-                    writer.write(
-                        &reports[i].topic,
-                        nanos(scan.stamp),
-                        &scan_to_msg(&scan, &frames[i]),
-                    )?;
-                    reports[i].scans_recorded += 1;
-                }
+                write_item(item)?;
             }
             break;
         }

@@ -37,10 +37,14 @@ pub fn decode_capture(bytes: &[u8]) -> CaptureDecode {
     let mut assembler = ScanAssembler::new();
     let mut out = CaptureDecode::default();
     let mut samples = Vec::new();
-    // Feed in pieces so that loop starts and commands reset the assembler at the right place.
-    for chunk in bytes.chunks(4096) {
+    // Feed in pieces so that loop starts and commands reset the assembler at the right place;
+    // the last piece (`None`) flushes what the stream left unfinished.
+    for chunk in bytes.chunks(4096).map(Some).chain([None]) {
         let mut events = Vec::new();
-        decoder.push(chunk, &mut samples, &mut events);
+        match chunk {
+            Some(c) => decoder.push(c, &mut samples, &mut events),
+            None => decoder.finish(&mut samples, &mut events),
+        }
         collect(
             &mut assembler,
             &mut samples,
@@ -50,16 +54,6 @@ pub fn decode_capture(bytes: &[u8]) -> CaptureDecode {
         );
         out.events.extend(events);
     }
-    let mut events = Vec::new();
-    decoder.finish(&mut samples, &mut events);
-    collect(
-        &mut assembler,
-        &mut samples,
-        &events,
-        decoder.offset(),
-        &mut out,
-    );
-    out.events.extend(events);
     out.stats = decoder.stats;
     out
 }
