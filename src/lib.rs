@@ -19,13 +19,17 @@
 
 pub mod calib;
 pub mod camera;
+pub mod checkerboard;
+pub mod compare;
 pub mod contour;
 pub mod demo;
 pub mod devices;
 pub mod geometry;
 pub mod lidar2d;
+pub mod lidar3d;
 pub mod log;
 pub mod overlay;
+pub mod pointcloud;
 pub mod rig;
 pub mod rplidar;
 pub mod session;

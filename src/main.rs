@@ -89,10 +89,50 @@ enum Command {
         #[command(subcommand)]
         what: cli::contour::ContourCommand,
     },
+    /// Simulate one robot with a 2D LiDAR pair and a 3D LiDAR seeing the same camera,
+    /// calibrate both ways (V-board and checkerboard) and compare them against the truth.
+    Compare {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Where to write both simulated data sets and results (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
 enum SimCommand {
+    /// Views of the default checkerboard for camera intrinsics: DIR/images/NN.png and
+    /// DIR/truth.toml.
+    Intrinsics {
+        #[arg(long, default_value_t = 10)]
+        views: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// A single checkerboard shot for 3D LiDAR to camera calibration: DIR/cloud.pcd,
+    /// DIR/image.png, DIR/rig.toml (extrinsic unknown), DIR/truth.toml, DIR/intensity.png.
+    Checkerboard {
+        #[arg(long, value_enum, default_value_t = lidarcam::lidar3d::Lidar3dModel::Avia)]
+        lidar: lidarcam::lidar3d::Lidar3dModel,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Put a pole in front of the board, hiding about 30% of it.
+        #[arg(long)]
+        occluded: bool,
+        /// Slide the board to the edge of the view, about 30% of its corners outside the image.
+        #[arg(long)]
+        at_border: bool,
+        /// LiDAR integration time (frames merged), seconds.
+        #[arg(long, default_value_t = 1.0)]
+        duration: f64,
+    },
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
     Contours {
@@ -144,6 +184,44 @@ enum SimCommand {
 
 #[derive(Subcommand)]
 enum CalibrateCommand {
+    /// The 3D LiDAR to the camera from single shots of a checkerboard (one cloud and one
+    /// image each; several shots are solved jointly).
+    Checkerboard {
+        #[arg(long)]
+        rig: PathBuf,
+        /// A shot's point cloud (PCD or PLY); frames of one shot separated by commas are merged.
+        #[arg(long, num_args = 1.., required = true)]
+        cloud: Vec<String>,
+        /// A shot's camera image, in the order of the clouds.
+        #[arg(long, num_args = 1.., required = true)]
+        image: Vec<PathBuf>,
+        /// Use only the first S seconds of each shot's cloud (per-point time needed).
+        #[arg(long)]
+        window: Option<f64>,
+        /// Where the LiDAR's 3D corners come from: the pattern fitted to all board points,
+        /// or the detected corners lifted one by one (the paper's way).
+        #[arg(long, value_enum, default_value_t = lidarcam::calib::checkerboard::LidarCorners::Fitted)]
+        lidar_corners: lidarcam::calib::checkerboard::LidarCorners,
+        /// The calibrated rig to write (default: calibrated-rig.toml beside the first cloud);
+        /// the coloured cloud goes beside it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Camera intrinsics (Zhang's method with distortion) from several checkerboard images.
+    Intrinsics {
+        #[arg(long, num_args = 1.., required = true)]
+        images: Vec<PathBuf>,
+        /// Inner corners, COLSxROWS as OpenCV counts them (a board of 10x7 squares is 9x6).
+        #[arg(long, value_parser = cli::checkerboard::parse_board, default_value = "9x6")]
+        board: (usize, usize),
+        /// Square size, metres.
+        #[arg(long, default_value_t = 0.05)]
+        square: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Each 2D LiDAR to the camera with a V-shaped board.
     Vboard {
         #[arg(long)]
@@ -193,6 +271,39 @@ fn run() -> Result<()> {
         } => cli::log::run_record(rig, out, duration, lidar, mode, capture_dir, json)?,
         Command::Log { what } => cli::log::run(what)?,
         Command::Contour { what } => cli::contour::run(what)?,
+        Command::Compare { seed, out, json } => cli::checkerboard::run_compare(seed, out, json)?,
+        Command::Sim {
+            what: SimCommand::Intrinsics { views, seed, out },
+        } => cli::checkerboard::run_sim_intrinsics(views, seed, out)?,
+        Command::Calibrate {
+            what:
+                CalibrateCommand::Checkerboard {
+                    rig,
+                    cloud,
+                    image,
+                    window,
+                    lidar_corners,
+                    out,
+                    json,
+                },
+        } => cli::checkerboard::run_calibrate_checkerboard(
+            rig,
+            cloud,
+            image,
+            window,
+            lidar_corners,
+            out,
+            json,
+        )?,
+        Command::Calibrate {
+            what:
+                CalibrateCommand::Intrinsics {
+                    images,
+                    board,
+                    square,
+                    json,
+                },
+        } => cli::checkerboard::run_calibrate_intrinsics(images, board, square, json)?,
         Command::Demo {
             out,
             seed,
@@ -246,6 +357,19 @@ fn run() -> Result<()> {
                 );
             }
         }
+        Command::Sim {
+            what:
+                SimCommand::Checkerboard {
+                    lidar,
+                    seed,
+                    out,
+                    occluded,
+                    at_border,
+                    duration,
+                },
+        } => cli::checkerboard::run_sim_checkerboard(
+            lidar, seed, out, occluded, at_border, duration,
+        )?,
         Command::Sim {
             what: SimCommand::Contours { count, seed, out },
         } => {

@@ -14,6 +14,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 use crate::camera::{Intrinsics, PinholeCamera};
 use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar2d::LidarModel;
+use crate::lidar3d::Lidar3dModel;
 use crate::vboard::VBoard;
 
 /// Errors from reading or checking a rig file.
@@ -174,6 +175,62 @@ impl CameraSpec {
     }
 }
 
+/// A 3D LiDAR on the rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Lidar3dSpec {
+    pub name: String,
+    /// `avia`, `spinning-32` or `spinning-128`.
+    pub model: Lidar3dModel,
+    /// TF frame of the point clouds. Default: the name.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_id: Option<String>,
+    /// Nominal mounting on the base, if known (the calibration does not use it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_from_lidar: Option<PoseRecord>,
+    /// Result of a checkerboard calibration to a camera, when one was made.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<Lidar3dCalibration>,
+}
+
+/// What a checkerboard calibration found for the 3D LiDAR.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Lidar3dCalibration {
+    pub camera: String,
+    pub camera_from_lidar: PoseRecord,
+    pub shots_used: usize,
+    pub corners_used: usize,
+    /// Reprojection error of the matched corners under the fit.
+    pub reprojection_rms_px: f64,
+}
+
+/// A printed checkerboard target. `inner_cols` x `inner_rows` count inner corners, as OpenCV
+/// does (a board of 10 x 7 squares has 9 x 6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckerboardSpec {
+    pub inner_cols: usize,
+    pub inner_rows: usize,
+    #[serde(deserialize_with = "positive")]
+    pub square_m: f64,
+    /// Light border around the squares, metres. Default 0.
+    #[serde(default)]
+    pub margin_m: f64,
+}
+
+impl Default for CheckerboardSpec {
+    /// The paper's board: 10 x 7 squares of 50 mm (9 x 6 inner corners), 30 mm margin.
+    fn default() -> Self {
+        CheckerboardSpec {
+            inner_cols: 9,
+            inner_rows: 6,
+            square_m: 0.05,
+            margin_m: 0.03,
+        }
+    }
+}
+
 /// A whole rig.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -187,7 +244,11 @@ pub struct Rig {
     #[serde(default, rename = "camera")]
     pub cameras: Vec<CameraSpec>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar3d: Option<Lidar3dSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vboard: Option<VBoard>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkerboard: Option<CheckerboardSpec>,
 }
 
 /// The line (1-based) of the `nth` (0-based) occurrence of `key = ...` in a TOML source.
@@ -253,7 +314,8 @@ impl Rig {
             .lidars
             .iter()
             .map(|l| &l.name)
-            .chain(self.cameras.iter().map(|c| &c.name));
+            .chain(self.cameras.iter().map(|c| &c.name))
+            .chain(self.lidar3d.iter().map(|l| &l.name));
         for (i, name) in sensors.enumerate() {
             if name.is_empty() {
                 return Err(invalid("name", i, "sensor names must not be empty".into()));
@@ -296,6 +358,32 @@ impl Rig {
                     ),
                 ));
             }
+        }
+        if let Some(l) = &self.lidar3d {
+            for (key, pose) in [
+                ("base_from_lidar", l.base_from_lidar.as_ref()),
+                (
+                    "camera_from_lidar",
+                    l.calibration.as_ref().map(|c| &c.camera_from_lidar),
+                ),
+            ] {
+                if let Some(p) = pose {
+                    p.to_pose()
+                        .map_err(|e| invalid(&format!("lidar3d.{key}"), 0, e.to_string()))?;
+                }
+            }
+        }
+        if let Some(b) = &self.checkerboard
+            && (b.inner_cols < 2 || b.inner_rows < 2 || b.margin_m < 0.0)
+        {
+            return Err(invalid(
+                "checkerboard.inner_cols",
+                0,
+                format!(
+                    "a checkerboard needs at least 2 x 2 inner corners and a margin >= 0, got {} x {}, margin {}",
+                    b.inner_cols, b.inner_rows, b.margin_m
+                ),
+            ));
         }
         if let Some(b) = &self.vboard {
             b.check()

@@ -1,5 +1,6 @@
 //! Subcommands of the `lidarcam` binary beyond calibration, one file each.
 
+pub mod checkerboard;
 pub mod contour;
 pub mod lidar;
 pub mod log;

@@ -23,6 +23,11 @@ pub struct RenderOptions {
     pub noise_sigma: f64,
     /// Exposure gain applied to radiance. Default 1.
     pub gain: f64,
+    /// Supersample only pixels whose four corners do not see the same uniform patch (same
+    /// polygon, same texel); the others take that patch's radiance, which is exact for flat
+    /// faces under a distant light. Much faster on large images; features smaller than a pixel
+    /// that touch no pixel corner are lost. Default false.
+    pub adaptive: bool,
 }
 
 impl Default for RenderOptions {
@@ -31,6 +36,7 @@ impl Default for RenderOptions {
             samples_per_side: 4,
             noise_sigma: 2.0,
             gain: 1.0,
+            adaptive: false,
         }
     }
 }
@@ -72,6 +78,9 @@ impl RayGrid {
     }
 }
 
+/// What a pixel corner sees: (polygon, texel), or nothing, and the radiance there.
+type CornerSample = (Option<(usize, i64)>, [f64; 3]);
+
 /// Renders the scene as seen by `cam` at `world_from_camera`.
 pub fn render(
     scene: &Scene,
@@ -84,6 +93,35 @@ pub fn render(
     let (w, h) = (cam.width as usize, cam.height as usize);
     let n = options.samples_per_side.max(1);
     let origin = world_from_camera.translation.vector.into();
+    // What each pixel corner sees: (polygon, texel) and the radiance there.
+    let corners: Option<Vec<CornerSample>> = options.adaptive.then(|| {
+        grid.coords
+            .par_iter()
+            .map(|xn| {
+                let dir = world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
+                match scene.cast(&origin, &dir) {
+                    None => (None, [0.0; 3]),
+                    Some(hit) => {
+                        let texel = scene.materials[hit.material].texel_at(&hit.point);
+                        (Some((hit.polygon, texel)), scene.shade_hit(&hit))
+                    }
+                }
+            })
+            .collect()
+    });
+    let uniform = |u: usize, v: usize| -> Option<[f64; 3]> {
+        let c = corners.as_ref()?;
+        let gw = grid.width;
+        let first = &c[v * gw + u];
+        [
+            c[v * gw + u + 1].0,
+            c[(v + 1) * gw + u].0,
+            c[(v + 1) * gw + u + 1].0,
+        ]
+        .iter()
+        .all(|k| *k == first.0)
+        .then_some(first.1)
+    };
     // Per-row seeds drawn from the injected RNG keep the result deterministic in parallel.
     let row_seeds: Vec<u64> = (0..h).map(|_| rng.random()).collect();
     let rows: Vec<Vec<[u8; 3]>> = (0..h)
@@ -95,16 +133,21 @@ pub fn render(
             (0..w)
                 .map(|u| {
                     let mut acc = [0.0; 3];
-                    for sy in 0..n {
-                        for sx in 0..n {
-                            // Stratified jitter: one sample in each sub-cell.
-                            let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
-                            let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
-                            let xn = grid.at(u as f64 + du, v as f64 + dv);
-                            let dir = world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
-                            let c = scene.shade(&origin, &dir);
-                            for k in 0..3 {
-                                acc[k] += c[k];
+                    if let Some(c) = uniform(u, v) {
+                        acc = c.map(|x| x * (n * n) as f64);
+                    } else {
+                        for sy in 0..n {
+                            for sx in 0..n {
+                                // Stratified jitter: one sample in each sub-cell.
+                                let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                                let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                                let xn = grid.at(u as f64 + du, v as f64 + dv);
+                                let dir =
+                                    world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
+                                let c = scene.shade(&origin, &dir);
+                                for k in 0..3 {
+                                    acc[k] += c[k];
+                                }
                             }
                         }
                     }

@@ -275,6 +275,7 @@ pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
         samples_per_side: 2,
         noise_sigma: rng.random_range(1.0..4.0),
         gain,
+        adaptive: false,
     };
     let image = render(&scene, &cam, &world_from_camera, &options, &mut rng);
 

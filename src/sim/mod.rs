@@ -13,9 +13,11 @@
 //! - [`contours`]: views with exact contour labels and instance masks, for the contour detector.
 
 pub mod camera;
+pub mod checkerboard;
 pub mod contours;
 pub mod drive;
 pub mod lidar;
+pub mod lidar3d;
 pub mod scene;
 pub mod vboard;
 

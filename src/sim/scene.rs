@@ -19,6 +19,40 @@ pub struct Material {
     /// Square tiles of this size (metres) alternate brightness by `checker_contrast`.
     pub checker_m: Option<f64>,
     pub checker_contrast: f64,
+    /// A printed checkerboard in the polygon's own frame (overrides `checker_m`).
+    pub board: Option<BoardTexture>,
+}
+
+/// A printed calibration checkerboard: dark and light squares in board coordinates, a light
+/// margin (the material's own albedo and reflectivity) around them.
+///
+/// Board frame as in [`crate::checkerboard`]: corner (i, j) at (i s, j s, 0); the square whose
+/// lowest-index corner is (a, b), a and b from -1, is dark when a + b is even.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoardTexture {
+    pub board_from_world: Pose3,
+    pub square_m: f64,
+    /// Squares along the board's x and y (inner corners + 1).
+    pub squares_x: usize,
+    pub squares_y: usize,
+    pub dark_albedo: [f64; 3],
+    pub dark_reflectivity: f64,
+}
+
+impl BoardTexture {
+    /// Index of the square at a world point, or `None` on the margin. Squares are numbered
+    /// row-major from the board origin's outer square.
+    pub fn square_at(&self, p: &Point3<f64>) -> Option<(i64, i64)> {
+        let q = self.board_from_world * p;
+        let a = (q.x / self.square_m).floor() as i64 + 1;
+        let b = (q.y / self.square_m).floor() as i64 + 1;
+        ((0..self.squares_x as i64).contains(&a) && (0..self.squares_y as i64).contains(&b))
+            .then_some((a, b))
+    }
+
+    fn is_dark(&self, p: &Point3<f64>) -> Option<bool> {
+        self.square_at(p).map(|(a, b)| (a + b) % 2 == 0)
+    }
 }
 
 impl Material {
@@ -28,6 +62,7 @@ impl Material {
             reflectivity,
             checker_m: None,
             checker_contrast: 0.0,
+            board: None,
         }
     }
 
@@ -42,8 +77,42 @@ impl Material {
         )
     }
 
+    /// LiDAR reflectivity at a surface point.
+    pub fn reflectivity_at(&self, p: &Point3<f64>) -> f64 {
+        match self
+            .board
+            .as_ref()
+            .and_then(|b| b.is_dark(p).map(|d| (b, d)))
+        {
+            Some((b, true)) => b.dark_reflectivity,
+            _ => self.reflectivity,
+        }
+    }
+
+    /// An id of the uniform patch of texture at a point: equal ids on one polygon mean equal
+    /// albedo, which lets the renderer skip supersampling inside uniform pixels.
+    pub fn texel_at(&self, p: &Point3<f64>) -> i64 {
+        if let Some(b) = &self.board {
+            return b.square_at(p).map_or(-1, |(a, c)| a * 1000 + c);
+        }
+        match self.checker_m {
+            None => 0,
+            Some(cell) => {
+                (p.x / cell).floor() as i64 * 1_000_000
+                    + (p.y / cell).floor() as i64 * 1000
+                    + (p.z / cell).floor() as i64
+            }
+        }
+    }
+
     /// Albedo at a surface point (tiles use the point's world x and y, then z).
     pub fn albedo_at(&self, p: &Point3<f64>) -> [f64; 3] {
+        if let Some(board) = &self.board {
+            return match board.is_dark(p) {
+                Some(true) => board.dark_albedo,
+                _ => self.albedo,
+            };
+        }
         match self.checker_m {
             None => self.albedo,
             Some(cell) => {
@@ -119,6 +188,8 @@ pub struct Hit {
     pub point: Point3<f64>,
     pub normal: Unit<Vector3<f64>>,
     pub material: usize,
+    /// Index of the polygon hit, in [`Scene::polygons`].
+    pub polygon: usize,
 }
 
 /// A scene: polygons, their materials, and the lighting.
@@ -190,6 +261,42 @@ impl Scene {
         }
     }
 
+    /// Adds a checkerboard panel (squares plus `margin_m` of light border) at
+    /// `world_from_board`; returns its material index.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_checkerboard(
+        &mut self,
+        world_from_board: &Pose3,
+        inner_cols: usize,
+        inner_rows: usize,
+        square_m: f64,
+        margin_m: f64,
+        light: Material,
+        dark_albedo: [f64; 3],
+        dark_reflectivity: f64,
+    ) -> usize {
+        let mut m = light;
+        m.board = Some(BoardTexture {
+            board_from_world: world_from_board.inverse(),
+            square_m,
+            squares_x: inner_cols + 1,
+            squares_y: inner_rows + 1,
+            dark_albedo,
+            dark_reflectivity,
+        });
+        let id = self.add_material(m);
+        let (x0, y0) = (-square_m - margin_m, -square_m - margin_m);
+        let x1 = inner_cols as f64 * square_m + margin_m;
+        let y1 = inner_rows as f64 * square_m + margin_m;
+        // Counter-clockwise seen from the front (board -z), so the normal faces the viewer.
+        let corners = [(x0, y0), (x0, y1), (x1, y1), (x1, y0)]
+            .iter()
+            .map(|&(x, y)| world_from_board * Point3::new(x, y, 0.0))
+            .collect();
+        self.add_polygon(corners, id);
+        id
+    }
+
     /// A furnished room around the origin: floor with large low-contrast tiles, four walls, a
     /// ceiling, a cabinet and a box off to the sides (out of the calibration area).
     pub fn room() -> Scene {
@@ -210,6 +317,7 @@ impl Scene {
             reflectivity: 0.7,
             checker_m: Some(0.6),
             checker_contrast: 0.04,
+            board: None,
         });
         let wall = s.add_material(Material::plain([0.78, 0.77, 0.74], 0.8));
         let wall2 = s.add_material(Material::plain([0.70, 0.72, 0.76], 0.8));
@@ -353,6 +461,7 @@ impl Scene {
                 point: origin + dir * t,
                 normal: poly.normal,
                 material: poly.material,
+                polygon: i,
             }
         })
     }
@@ -361,13 +470,16 @@ impl Scene {
     pub fn shade(&self, origin: &Point3<f64>, dir: &Vector3<f64>) -> [f64; 3] {
         match self.cast(origin, dir) {
             None => [0.0; 3],
-            Some(hit) => {
-                let m = &self.materials[hit.material];
-                let diffuse = hit.normal.dot(&self.light).abs();
-                let light = self.ambient + (1.0 - self.ambient) * diffuse;
-                m.albedo_at(&hit.point).map(|c| c * light)
-            }
+            Some(hit) => self.shade_hit(&hit),
         }
+    }
+
+    /// Radiance of a hit: constant over a polygon's uniform texel (distant light, flat faces).
+    pub fn shade_hit(&self, hit: &Hit) -> [f64; 3] {
+        let m = &self.materials[hit.material];
+        let diffuse = hit.normal.dot(&self.light).abs();
+        let light = self.ambient + (1.0 - self.ambient) * diffuse;
+        m.albedo_at(&hit.point).map(|c| c * light)
     }
 }
 

@@ -1,0 +1,134 @@
+//! Single-shot checkerboard calibration: accuracy over seeds and speed per stage, on one core.
+//! `cargo bench --bench checkerboard` (5 seeds; without `--bench`, 2 seeds as a smoke run).
+//!
+//! Per seed: a simulated Avia shot (1 s, default scene), then the whole pipeline timed on one
+//! thread: camera-image detection, intensity image, intensity-image detection, plane, lattice
+//! matching and pattern fit, EPnP + LM. Accuracy against the truth: rotation, translation,
+//! held-out reprojection (cloud points away from the board, estimate against truth), with
+//! the pattern-fit corners (ours) and the lifted corners (the paper's way). The camera images
+//! are written to `target/checkerboard-bench/` so that `tools/opencv_chessboard.py` can time
+//! OpenCV's `findChessboardCornersSB` on the same images.
+
+use std::time::Instant;
+
+use lidarcam::calib::checkerboard::{CheckerboardOptions, LidarCorners, analyse_shot, solve};
+use lidarcam::checkerboard::{BoardSpec, DetectOptions, detect_checkerboard, gray_f32};
+use lidarcam::geometry::rotation_error_deg;
+use lidarcam::lidar3d::{Lidar3dModel, intensity_image};
+use lidarcam::sim::checkerboard::{CheckerboardSimConfig, heldout_errors, simulate_checkerboard};
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// seed, method, rotation deg, translation cm, held-out px, corners, seconds.
+type Row = (u64, LidarCorners, f64, f64, f64, usize, f64);
+
+fn main() {
+    let quick = !std::env::args().any(|a| a == "--bench");
+    let seeds: Vec<u64> = if quick { vec![1, 2] } else { (1..=5).collect() };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global()
+        .expect("one thread");
+    let out_dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/checkerboard-bench");
+    std::fs::create_dir_all(&out_dir).expect("bench output folder");
+    let mut stages: [Vec<f64>; 4] = Default::default();
+    let mut rows = Vec::new();
+    for &seed in &seeds {
+        let shot = simulate_checkerboard(&CheckerboardSimConfig::new(Lidar3dModel::Avia, seed));
+        shot.image
+            .save(out_dir.join(format!("{seed:02}.png")))
+            .expect("image written");
+        let cam = shot.rig.cameras[0].model().expect("intrinsics");
+        let board = shot.truth.board;
+        let spec = BoardSpec {
+            inner_cols: board.inner_cols,
+            inner_rows: board.inner_rows,
+            square_m: board.square_m,
+        };
+        let projection = Lidar3dModel::Avia.default_projection();
+        let truth = shot.truth.camera_from_lidar();
+        for method in [LidarCorners::Fitted, LidarCorners::Lifted] {
+            let mut options = CheckerboardOptions::new(projection);
+            options.lidar_corners = method;
+            // The whole pipeline, image decoding excluded (the image is in memory).
+            let t0 = Instant::now();
+            let gray = gray_f32(&image::DynamicImage::ImageRgb8(shot.image.clone()));
+            let analysis = analyse_shot(0, &cam, &board, &gray, &shot.cloud, None, &options);
+            let result = analysis.and_then(|a| solve(&cam, &[a]).map(|c| (a_matched(&c), c)));
+            let total = t0.elapsed().as_secs_f64();
+            match result {
+                Ok((matched, c)) => {
+                    let p = c.camera_from_lidar;
+                    let rot = rotation_error_deg(&p.rotation, &truth.rotation);
+                    let trans = (p.translation.vector - truth.translation.vector).norm() * 100.0;
+                    let held = heldout_errors(&shot.truth, &cam, &shot.cloud, &p)
+                        .map_or(f64::NAN, |h| h.0);
+                    rows.push((seed, method, rot, trans, held, matched, total));
+                }
+                Err(e) => println!("seed {seed} {method:?}: failed: {e}"),
+            }
+        }
+        // Stage timings (fitted corners).
+        let t = Instant::now();
+        let gray = gray_f32(&image::DynamicImage::ImageRgb8(shot.image.clone()));
+        let _ = detect_checkerboard(&gray, &spec, &DetectOptions::camera());
+        stages[0].push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let img = intensity_image(&shot.cloud, &projection);
+        stages[1].push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let _ = detect_checkerboard(&img.image, &spec, &DetectOptions::lidar_intensity());
+        stages[2].push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("seed  corners  matched  rotation deg  translation cm  held-out mean px  seconds");
+    for &(seed, method, rot, trans, held, matched, total) in &rows {
+        println!(
+            "{seed:>4}  {:<7}  {matched:>7}  {rot:>12.4}  {trans:>14.3}  {held:>16.3}  {total:>7.3}",
+            match method {
+                LidarCorners::Fitted => "fitted",
+                LidarCorners::Lifted => "lifted",
+            }
+        );
+    }
+    for method in [LidarCorners::Fitted, LidarCorners::Lifted] {
+        let pick = |f: &dyn Fn(&Row) -> f64| {
+            let mut v: Vec<f64> = rows.iter().filter(|r| r.1 == method).map(f).collect();
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                median(&mut v)
+            }
+        };
+        println!(
+            "median over {} seeds, {method:?} corners: rotation {:.4} deg, translation {:.3} cm, held-out mean {:.3} px, whole pipeline {:.3} s on one core",
+            seeds.len(),
+            pick(&|r| r.2),
+            pick(&|r| r.3),
+            pick(&|r| r.4),
+            pick(&|r| r.6),
+        );
+    }
+    println!(
+        "stages (median ms, one core): camera detection {:.1}, intensity image {:.1}, intensity-image detection {:.1}",
+        median(&mut stages[0]),
+        median(&mut stages[1]),
+        median(&mut stages[2])
+    );
+    println!(
+        "camera images for tools/opencv_chessboard.py: {}",
+        out_dir.display()
+    );
+}
+
+fn a_matched(c: &lidarcam::calib::checkerboard::CheckerboardCalibration) -> usize {
+    c.corners_used
+}

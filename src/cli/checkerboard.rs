@@ -1,0 +1,534 @@
+//! `sim checkerboard`, `sim intrinsics`, `calibrate checkerboard`, `calibrate intrinsics` and
+//! `compare`: the 3D LiDAR side of the stack.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Result, anyhow};
+use lidarcam::calib::checkerboard::{
+    CheckerboardOptions, GrayF32, LidarCorners, analyse_shot, colour_cloud, solve,
+};
+use lidarcam::calib::intrinsics::{IntrinsicsView, calibrate_intrinsics};
+use lidarcam::camera::PinholeCamera;
+use lidarcam::checkerboard::{BoardSpec, DetectOptions, detect_checkerboard, gray_f32};
+use lidarcam::geometry::{PoseRecord, rotation_error_deg};
+use lidarcam::lidar3d::Lidar3dModel;
+use lidarcam::pointcloud::{PointCloud, read_cloud, write_cloud};
+use lidarcam::rig::{Lidar3dCalibration, Rig};
+use lidarcam::sim::checkerboard::{
+    CheckerboardSimConfig, CheckerboardTruth, heldout_errors, simulate_checkerboard, write_shot,
+};
+
+/// `lidarcam sim checkerboard`.
+pub fn run_sim_checkerboard(
+    model: Lidar3dModel,
+    seed: u64,
+    out: PathBuf,
+    occluded: bool,
+    at_border: bool,
+    duration: f64,
+) -> Result<()> {
+    let start = Instant::now();
+    let mut config = CheckerboardSimConfig::new(model, seed);
+    config.occluded = occluded;
+    config.at_border = at_border;
+    config.duration_s = duration;
+    let shot = simulate_checkerboard(&config);
+    write_shot(&shot, &out).map_err(|e| anyhow!(e))?;
+    let cam_visible = shot
+        .truth
+        .corners
+        .iter()
+        .filter(|c| c.camera_visible)
+        .count();
+    let lidar_visible = shot
+        .truth
+        .corners
+        .iter()
+        .filter(|c| c.lidar_visible)
+        .count();
+    println!(
+        "wrote cloud.pcd ({} points), image.png, rig.toml, truth.toml and intensity.png to {} in {:.1} s; corners visible: camera {cam_visible}, LiDAR {lidar_visible} of {}",
+        shot.cloud.len(),
+        out.display(),
+        start.elapsed().as_secs_f64(),
+        shot.truth.corners.len()
+    );
+    Ok(())
+}
+
+/// `lidarcam sim intrinsics`.
+pub fn run_sim_intrinsics(views: usize, seed: u64, out: PathBuf) -> Result<()> {
+    let start = Instant::now();
+    let (images, truth) = lidarcam::sim::checkerboard::simulate_intrinsics_views(views, seed);
+    lidarcam::sim::checkerboard::write_intrinsics_views(&images, &truth, &out)
+        .map_err(|e| anyhow!(e))?;
+    println!(
+        "wrote {views} views to {}/images and the truth to {}/truth.toml in {:.1} s",
+        out.display(),
+        out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn load_gray(path: &std::path::Path) -> Result<(image::RgbImage, GrayF32)> {
+    let img =
+        image::open(path).map_err(|e| anyhow!("cannot read image {}: {e}", path.display()))?;
+    let gray = gray_f32(&img);
+    Ok((img.to_rgb8(), gray))
+}
+
+/// Parses `COLSxROWS` (inner corners).
+pub fn parse_board(s: &str) -> Result<(usize, usize), String> {
+    let (c, r) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected COLSxROWS such as 9x6, got `{s}`"))?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|n| *n >= 2)
+            .ok_or_else(|| format!("expected COLSxROWS with counts >= 2 such as 9x6, got `{s}`"))
+    };
+    Ok((parse(c)?, parse(r)?))
+}
+
+/// `lidarcam calibrate intrinsics`.
+pub fn run_calibrate_intrinsics(
+    images: Vec<PathBuf>,
+    board: (usize, usize),
+    square: f64,
+    json: bool,
+) -> Result<()> {
+    let start = Instant::now();
+    if !(square.is_finite() && square > 0.0) {
+        return Err(anyhow!(
+            "--square must be a positive length in metres, got {square}"
+        ));
+    }
+    let spec = BoardSpec {
+        inner_cols: board.0,
+        inner_rows: board.1,
+        square_m: square,
+    };
+    let mut size = None;
+    let mut views = Vec::new();
+    let mut used = Vec::new();
+    let mut skipped = Vec::new();
+    for path in &images {
+        let (rgb, gray) = load_gray(path)?;
+        match size {
+            None => size = Some((rgb.width(), rgb.height())),
+            Some(s) if s != (rgb.width(), rgb.height()) => {
+                return Err(anyhow!(
+                    "{} is {}x{}, the first image was {}x{}: one camera, one size",
+                    path.display(),
+                    rgb.width(),
+                    rgb.height(),
+                    s.0,
+                    s.1
+                ));
+            }
+            _ => {}
+        }
+        let det = match detect_checkerboard(&gray, &spec, &DetectOptions::camera()) {
+            Ok(d) => d,
+            Err(e) => {
+                skipped.push((path.display().to_string(), e.to_string()));
+                continue;
+            }
+        };
+        let placements = det.placements(&spec);
+        if placements.len() != 1 {
+            skipped.push((
+                path.display().to_string(),
+                format!(
+                    "only part of the board is visible ({} corners) and its place on the board is ambiguous",
+                    det.corners.len()
+                ),
+            ));
+            continue;
+        }
+        let p = placements[0];
+        let (object, pixels) = det
+            .corners
+            .iter()
+            .map(|c| {
+                let (i, j) = p.map(c.grid);
+                (
+                    nalgebra::Point2::new(i as f64 * square, j as f64 * square),
+                    c.pixel,
+                )
+            })
+            .unzip();
+        views.push(IntrinsicsView { object, pixels });
+        used.push(path.display().to_string());
+    }
+    for (path, why) in &skipped {
+        eprintln!("skipped {path}: {why}");
+    }
+    let (w, h) = size.ok_or_else(|| anyhow!("no images given"))?;
+    let fit = calibrate_intrinsics(w, h, &views).map_err(|e| {
+        anyhow!(
+            "{e} ({} of {} images had a usable board)",
+            views.len(),
+            images.len()
+        )
+    })?;
+    let k = fit.intrinsics;
+    // With a simulated set (truth.toml beside the images folder), report the errors.
+    let truth = images
+        .first()
+        .and_then(|p| p.parent())
+        .and_then(|d| d.parent())
+        .map(|d| d.join("truth.toml"))
+        .filter(|p| p.exists())
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| toml::from_str::<lidarcam::sim::checkerboard::IntrinsicsTruth>(&t).ok());
+    let seconds = start.elapsed().as_secs_f64();
+    if json {
+        let mut v = serde_json::json!({
+            "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+            "distortion": k.distortion,
+            "rms_px": fit.rms_px,
+            "images_used": fit.views_used,
+            "images_skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "why": why})).collect::<Vec<_>>(),
+            "per_image_rms_px": fit.per_view_rms_px,
+            "seconds": seconds,
+        });
+        if let Some(t) = &truth {
+            v["focal_error_pct"] = (100.0 * (k.fx - t.intrinsics.fx).abs() / t.intrinsics.fx)
+                .max(100.0 * (k.fy - t.intrinsics.fy).abs() / t.intrinsics.fy)
+                .into();
+            v["principal_point_error_px"] = (k.cx - t.intrinsics.cx)
+                .hypot(k.cy - t.intrinsics.cy)
+                .into();
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "intrinsics from {} of {} images ({}x{}):",
+            fit.views_used,
+            images.len(),
+            w,
+            h
+        );
+        println!(
+            "  fx {:.3}  fy {:.3}  cx {:.3}  cy {:.3}",
+            k.fx, k.fy, k.cx, k.cy
+        );
+        println!(
+            "  distortion k1 {:.5} k2 {:.5} p1 {:.6} p2 {:.6} k3 {:.5}",
+            k.distortion[0], k.distortion[1], k.distortion[2], k.distortion[3], k.distortion[4]
+        );
+        println!("  reprojection RMS {:.3} px; {seconds:.2} s", fit.rms_px);
+        if let Some(t) = &truth {
+            println!(
+                "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px",
+                100.0 * (k.fx - t.intrinsics.fx) / t.intrinsics.fx,
+                100.0 * (k.fy - t.intrinsics.fy) / t.intrinsics.fy,
+                (k.cx - t.intrinsics.cx).hypot(k.cy - t.intrinsics.cy)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// One shot's files: frames merged into one cloud, and the image.
+struct ShotFiles {
+    clouds: Vec<PathBuf>,
+    image: PathBuf,
+}
+
+/// `lidarcam calibrate checkerboard`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_calibrate_checkerboard(
+    rig_path: PathBuf,
+    clouds: Vec<String>,
+    images: Vec<PathBuf>,
+    window: Option<f64>,
+    lidar_corners: LidarCorners,
+    out: Option<PathBuf>,
+    json: bool,
+) -> Result<()> {
+    let start = Instant::now();
+    let rig = Rig::load(&rig_path)?;
+    if clouds.len() != images.len() {
+        return Err(anyhow!(
+            "{} --cloud and {} --image given: one of each per shot (merge a shot's frames with commas: --cloud a.pcd,b.pcd)",
+            clouds.len(),
+            images.len()
+        ));
+    }
+    if clouds.is_empty() {
+        return Err(anyhow!("no shots: give --cloud PCD and --image IMG"));
+    }
+    let lidar = rig.lidar3d.as_ref().ok_or_else(|| {
+        anyhow!(
+            "{} has no [lidar3d] section: the 3D LiDAR to calibrate",
+            rig_path.display()
+        )
+    })?;
+    let cam_spec = rig
+        .cameras
+        .first()
+        .ok_or_else(|| anyhow!("{} has no camera", rig_path.display()))?;
+    let cam = cam_spec.model().ok_or_else(|| {
+        anyhow!(
+            "camera `{}` in {} has no intrinsics; run `lidarcam calibrate intrinsics` first",
+            cam_spec.name,
+            rig_path.display()
+        )
+    })?;
+    let board = rig.checkerboard.unwrap_or_default();
+    let nominal = match (&lidar.base_from_lidar, Some(&cam_spec.base_from_camera)) {
+        (Some(l), Some(c)) => Some(c.to_pose()?.inverse() * l.to_pose()?),
+        _ => None,
+    };
+    let shots: Vec<ShotFiles> = clouds
+        .iter()
+        .zip(&images)
+        .map(|(c, i)| ShotFiles {
+            clouds: c.split(',').map(PathBuf::from).collect(),
+            image: i.clone(),
+        })
+        .collect();
+    let mut options = CheckerboardOptions::new(lidar.model.default_projection());
+    options.lidar_corners = lidar_corners;
+    let mut analyses = Vec::new();
+    let mut loaded = Vec::new();
+    for (k, shot) in shots.iter().enumerate() {
+        let mut cloud = PointCloud::default();
+        for path in &shot.clouds {
+            let frame = read_cloud(path)?;
+            append(&mut cloud, frame, path)?;
+        }
+        if let Some(w) = window {
+            cloud = cloud.time_window(0.0, w);
+        }
+        let (rgb, gray) = load_gray(&shot.image)?;
+        if (rgb.width(), rgb.height()) != (cam.width, cam.height) {
+            return Err(anyhow!(
+                "{} is {}x{} but camera `{}` is {}x{}",
+                shot.image.display(),
+                rgb.width(),
+                rgb.height(),
+                cam_spec.name,
+                cam.width,
+                cam.height
+            ));
+        }
+        let analysis = analyse_shot(k, &cam, &board, &gray, &cloud, nominal.as_ref(), &options)
+            .map_err(|e| {
+                anyhow!(
+                    "{e} (cloud {}, image {})",
+                    shot.clouds[0].display(),
+                    shot.image.display()
+                )
+            })?;
+        analyses.push(analysis);
+        loaded.push((cloud, rgb));
+    }
+    let calib = solve(&cam, &analyses)?;
+    let seconds = start.elapsed().as_secs_f64();
+    let pose = calib.camera_from_lidar;
+
+    // Outputs: the calibrated rig and the coloured clouds beside it.
+    let out = out.unwrap_or_else(|| {
+        shots[0].clouds[0]
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join("calibrated-rig.toml")
+    });
+    let mut calibrated = rig.clone();
+    if let Some(l) = calibrated.lidar3d.as_mut() {
+        l.calibration = Some(Lidar3dCalibration {
+            camera: cam_spec.name.clone(),
+            camera_from_lidar: PoseRecord::from(&pose),
+            shots_used: analyses.len(),
+            corners_used: calib.corners_used,
+            reprojection_rms_px: calib.rms_px,
+        });
+    }
+    calibrated.save(
+        &out,
+        &format!(
+            "Calibrated by `lidarcam calibrate checkerboard` from {} shot(s); camera_from_lidar is in [lidar3d.calibration].",
+            analyses.len()
+        ),
+    )?;
+    let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
+    let mut coloured_files = Vec::new();
+    for (k, (cloud, rgb)) in loaded.iter().enumerate() {
+        let coloured = colour_cloud(cloud, rgb, &cam, &pose);
+        let name = if loaded.len() == 1 {
+            "coloured-cloud.ply".to_string()
+        } else {
+            format!("coloured-cloud-{k}.ply")
+        };
+        let path = out_dir.join(name);
+        write_cloud(&path, &coloured)?;
+        coloured_files.push(path);
+    }
+
+    // Truth, when the first shot comes from the simulator.
+    let truth = shots[0].clouds[0]
+        .parent()
+        .map(|d| d.join("truth.toml"))
+        .filter(|p| p.exists())
+        .map(|p| CheckerboardTruth::load(&p))
+        .transpose()
+        .map_err(|e| anyhow!(e))?;
+    let truth_errors = truth.as_ref().map(|t| {
+        let tp = t.camera_from_lidar();
+        let rot = rotation_error_deg(&pose.rotation, &tp.rotation);
+        let trans = (pose.translation.vector - tp.translation.vector).norm() * 100.0;
+        let heldout = heldout_errors(
+            t,
+            &PinholeCamera::new(cam.width, cam.height, t.intrinsics),
+            &loaded[0].0,
+            &pose,
+        );
+        (rot, trans, heldout)
+    });
+
+    if json {
+        let shots_json: Vec<serde_json::Value> = analyses
+            .iter()
+            .zip(&calib.per_shot_px)
+            .map(|(a, (mean, rms))| {
+                serde_json::json!({
+                    "camera_corners": a.camera_corners,
+                    "lidar_corners": a.lidar_corners,
+                    "matched": a.matched,
+                    "corners_used": a.correspondences.len(),
+                    "missing": a.missing.len(),
+                    "reprojection_mean_px": mean,
+                    "reprojection_rms_px": rms,
+                    "board_points": a.board_points,
+                    "measured_square_mm": a.measured_square_m * 1e3,
+                    "lidar_corner_method": a.lidar_method,
+                    "camera_placement": a.camera_cue,
+                    "lidar_placement": a.lidar_cue,
+                })
+            })
+            .collect();
+        let record = PoseRecord::from(&pose);
+        let mut v = serde_json::json!({
+            "shots": shots_json,
+            "extrinsic": {
+                "translation_m": record.translation_m,
+                "quaternion_xyzw": record.quaternion_xyzw,
+            },
+            "reprojection_mean_px": calib.mean_px,
+            "reprojection_rms_px": calib.rms_px,
+            "corners_used": calib.corners_used,
+            "seconds": seconds,
+            "rig": out,
+            "coloured_clouds": coloured_files,
+        });
+        if let Some((rot, trans, heldout)) = truth_errors {
+            v["rotation_error_deg"] = rot.into();
+            v["translation_error_cm"] = trans.into();
+            if let Some((mean, rms, n)) = heldout {
+                v["heldout_mean_px"] = mean.into();
+                v["heldout_rms_px"] = rms.into();
+                v["heldout_points"] = n.into();
+            }
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("shot  camera corners  LiDAR corners  matched  missing  used  mean px  RMS px");
+        for (k, (a, (mean, rms))) in analyses.iter().zip(&calib.per_shot_px).enumerate() {
+            println!(
+                "{k:>4}  {:>14}  {:>13}  {:>7}  {:>7}  {:>4}  {mean:>7.3}  {rms:>6.3}",
+                a.camera_corners,
+                a.lidar_corners,
+                a.matched,
+                a.missing.len(),
+                a.correspondences.len()
+            );
+        }
+        let r = PoseRecord::from(&pose);
+        println!(
+            "\ncamera_from_lidar: translation_m [{:.4}, {:.4}, {:.4}], quaternion_xyzw [{:.5}, {:.5}, {:.5}, {:.5}]",
+            r.translation_m[0],
+            r.translation_m[1],
+            r.translation_m[2],
+            r.quaternion_xyzw[0],
+            r.quaternion_xyzw[1],
+            r.quaternion_xyzw[2],
+            r.quaternion_xyzw[3]
+        );
+        println!(
+            "{} corners, reprojection mean {:.3} px, RMS {:.3} px; {seconds:.2} s",
+            calib.corners_used, calib.mean_px, calib.rms_px
+        );
+        if let Some((rot, trans, heldout)) = truth_errors {
+            print!("against the truth: rotation {rot:.3} deg, translation {trans:.2} cm");
+            if let Some((mean, rms, n)) = heldout {
+                print!("; held-out points ({n}): mean {mean:.3} px, RMS {rms:.3} px");
+            }
+            println!();
+        }
+        println!(
+            "wrote {} and {}",
+            out.display(),
+            coloured_files
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Appends a frame to a shot's cloud, with the file named in the error.
+fn append(cloud: &mut PointCloud, frame: PointCloud, path: &std::path::Path) -> Result<()> {
+    if cloud.is_empty() {
+        *cloud = frame;
+        return Ok(());
+    }
+    cloud
+        .append(&frame)
+        .map_err(|e| anyhow!("merging {}: {e}", path.display()))
+}
+
+/// `lidarcam compare`.
+pub fn run_compare(seed: u64, out: Option<PathBuf>, json: bool) -> Result<()> {
+    let start = Instant::now();
+    let (dir, _temp) = match out {
+        Some(d) => (d, None),
+        None => {
+            let d = std::env::temp_dir()
+                .join(format!("lidarcam-compare-{}-{seed}", std::process::id()));
+            (d.clone(), Some(TempDir(d)))
+        }
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+    let c = lidarcam::compare::compare(seed, &dir).map_err(|e| anyhow!(e))?;
+    if json {
+        let mut v = serde_json::to_value(&c)?;
+        v["total_seconds"] = start.elapsed().as_secs_f64().into();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("lidarcam compare: seed {seed}, camera {}\n", c.camera);
+        print!("{}", lidarcam::compare::table(&c));
+        println!(
+            "\nheld-out: RMS pixel distance between the estimate's and the truth's projections of points no fit used; whole run {:.1} s",
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// Removes a temporary folder when dropped.
+struct TempDir(PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}

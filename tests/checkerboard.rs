@@ -1,0 +1,361 @@
+//! The 3D LiDAR side: checkerboard detection on rendered camera and intensity images against
+//! the simulator's truth, the single-shot calibration end to end, camera intrinsics, the 2D
+//! versus 3D comparison, and bad input.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use lidarcam::checkerboard::{BoardSpec, DetectOptions, detect_checkerboard, gray_f32};
+use lidarcam::lidar3d::{Lidar3dModel, intensity_image};
+use lidarcam::sim::checkerboard::{
+    CheckerboardShot, CheckerboardSimConfig, simulate_checkerboard, write_shot,
+};
+use nalgebra::Point2;
+
+use crate::common::lidarcam;
+
+/// A shot per (model, seed, occluded, at_border), simulated once per test binary.
+fn shot(model: Lidar3dModel, seed: u64, occluded: bool, at_border: bool) -> Arc<CheckerboardShot> {
+    type Key = (Lidar3dModel, u64, bool, bool);
+    static CACHE: OnceLock<Mutex<Vec<(Key, Arc<CheckerboardShot>)>>> = OnceLock::new();
+    let key = (model, seed, occluded, at_border);
+    let cache = CACHE.get_or_init(|| Mutex::new(Vec::new()));
+    if let Some((_, s)) = cache.lock().unwrap().iter().find(|(k, _)| *k == key) {
+        return s.clone();
+    }
+    let mut config = CheckerboardSimConfig::new(model, seed);
+    config.occluded = occluded;
+    config.at_border = at_border;
+    let s = Arc::new(simulate_checkerboard(&config));
+    cache.lock().unwrap().push((key, s.clone()));
+    s
+}
+
+fn shot_dir(name: &str, s: &CheckerboardShot) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lidarcam-cb-{}-{name}", std::process::id()));
+    write_shot(s, &dir).unwrap();
+    dir
+}
+
+fn spec(s: &CheckerboardShot) -> BoardSpec {
+    BoardSpec {
+        inner_cols: s.truth.board.inner_cols,
+        inner_rows: s.truth.board.inner_rows,
+        square_m: s.truth.board.square_m,
+    }
+}
+
+/// Detected corners by board index (the detection must have exactly one placement).
+fn placed(
+    det: &lidarcam::checkerboard::Detection,
+    board: &BoardSpec,
+) -> HashMap<(usize, usize), Point2<f64>> {
+    let p = det.placements(board);
+    assert_eq!(p.len(), 1, "expected a unique placement, got {}", p.len());
+    det.corners
+        .iter()
+        .map(|c| {
+            let (i, j) = p[0].map(c.grid);
+            ((i as usize, j as usize), c.pixel)
+        })
+        .collect()
+}
+
+#[test]
+fn camera_corners_match_the_truth_to_a_tenth_of_a_pixel() {
+    for seed in [1, 2] {
+        let s = shot(Lidar3dModel::Avia, seed, false, false);
+        let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
+        let board = spec(&s);
+        let det = detect_checkerboard(&gray, &board, &DetectOptions::camera()).unwrap();
+        let found = placed(&det, &board);
+        assert_eq!(found.len(), 54, "seed {seed}: all corners of a clean board");
+        let errors: Vec<f64> = s
+            .truth
+            .corners
+            .iter()
+            .map(|t| {
+                let p = found[&(t.i, t.j)];
+                (p - Point2::new(t.camera_px[0], t.camera_px[1])).norm()
+            })
+            .collect();
+        let rms = lidarcam::geometry::rms(errors.iter().copied());
+        assert!(rms < 0.1, "seed {seed}: corner RMS {rms:.3} px");
+    }
+}
+
+#[test]
+fn occluded_board_gives_every_visible_corner_and_invents_none() {
+    let s = shot(Lidar3dModel::Avia, 3, true, false);
+    let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
+    let board = spec(&s);
+    let det = detect_checkerboard(&gray, &board, &DetectOptions::camera()).unwrap();
+    let visible: Vec<_> = s
+        .truth
+        .corners
+        .iter()
+        .filter(|c| c.camera_visible)
+        .collect();
+    assert!(visible.len() < 45, "the pole hides part of the board");
+    // Every detected corner is a true corner, within a pixel, under at least one placement
+    // (the index offset of a partial board is resolved later, from its surroundings).
+    let truth_px: Vec<Point2<f64>> = s
+        .truth
+        .corners
+        .iter()
+        .map(|t| Point2::new(t.camera_px[0], t.camera_px[1]))
+        .collect();
+    for c in &det.corners {
+        let nearest = truth_px
+            .iter()
+            .map(|t| (t - c.pixel).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            nearest < 1.0,
+            "invented corner at {} ({nearest:.2} px from any true one)",
+            c.pixel
+        );
+    }
+    for v in &visible {
+        let t = Point2::new(v.camera_px[0], v.camera_px[1]);
+        assert!(
+            det.corners.iter().any(|c| (c.pixel - t).norm() < 1.0),
+            "visible corner ({}, {}) at {t} not found",
+            v.i,
+            v.j
+        );
+    }
+}
+
+#[test]
+fn intensity_image_corners_match_the_truth() {
+    for seed in [1, 2] {
+        let s = shot(Lidar3dModel::Avia, seed, false, false);
+        let proj = Lidar3dModel::Avia.default_projection();
+        let img = intensity_image(&s.cloud, &proj);
+        let board = spec(&s);
+        let det =
+            detect_checkerboard(&img.image, &board, &DetectOptions::lidar_intensity()).unwrap();
+        let truth: Vec<((usize, usize), Point2<f64>)> = s
+            .truth
+            .corners
+            .iter()
+            .map(|t| {
+                let dir = nalgebra::Vector3::from(t.lidar_xyz);
+                ((t.i, t.j), proj.pixel_of(&dir).unwrap())
+            })
+            .collect();
+        // Every detection is near a true corner; most of the board is found.
+        let mut errors = Vec::new();
+        for c in &det.corners {
+            let nearest = truth
+                .iter()
+                .map(|(_, t)| (t - c.pixel).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                nearest < 1.5,
+                "seed {seed}: corner {} is {nearest:.2} px from any true one",
+                c.pixel
+            );
+            errors.push(nearest);
+        }
+        assert!(
+            det.corners.len() >= 40,
+            "seed {seed}: {} of 54 found",
+            det.corners.len()
+        );
+        let rms = lidarcam::geometry::rms(errors.iter().copied());
+        assert!(
+            rms < 0.5,
+            "seed {seed}: intensity-image corner RMS {rms:.3} px"
+        );
+    }
+}
+
+fn calibrate_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    let rig = dir.join("rig.toml");
+    let cloud = dir.join("cloud.pcd");
+    let image = dir.join("image.png");
+    let mut args = vec![
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--cloud",
+        cloud.to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "calibrate checkerboard failed: {err}");
+    serde_json::from_str(&out).unwrap()
+}
+
+#[test]
+fn single_shot_calibration_meets_the_targets_against_truth() {
+    for seed in [1, 2] {
+        let s = shot(Lidar3dModel::Avia, seed, false, false);
+        let dir = shot_dir(&format!("e2e-{seed}"), &s);
+        let v = calibrate_json(&dir, &[]);
+        let shot0 = &v["shots"][0];
+        assert_eq!(shot0["camera_corners"], 54);
+        assert!(shot0["matched"].as_u64().unwrap() >= 40, "{v}");
+        let rot = v["rotation_error_deg"].as_f64().unwrap();
+        let trans = v["translation_error_cm"].as_f64().unwrap();
+        let heldout = v["heldout_mean_px"].as_f64().unwrap();
+        assert!(rot < 0.15, "seed {seed}: rotation error {rot:.3} deg");
+        assert!(trans < 1.5, "seed {seed}: translation error {trans:.2} cm");
+        assert!(heldout < 0.7, "seed {seed}: held-out mean {heldout:.3} px");
+        assert_eq!(
+            v["extrinsic"]["quaternion_xyzw"].as_array().unwrap().len(),
+            4
+        );
+        assert!(v["seconds"].as_f64().unwrap() > 0.0);
+        // The calibrated rig reads back with the extrinsic, and the coloured cloud exists.
+        let rig = lidarcam::rig::Rig::load(&dir.join("calibrated-rig.toml")).unwrap();
+        let cal = rig.lidar3d.unwrap().calibration.unwrap();
+        let t = cal.camera_from_lidar.translation_m;
+        let j = v["extrinsic"]["translation_m"].as_array().unwrap();
+        assert!((t[0] - j[0].as_f64().unwrap()).abs() < 1e-9);
+        let coloured = lidarcam::pointcloud::read_cloud(&dir.join("coloured-cloud.ply")).unwrap();
+        assert!(coloured.len() > 10_000 && coloured.rgb.is_some());
+    }
+}
+
+#[test]
+fn occluded_and_border_shots_still_calibrate() {
+    for (name, occluded, at_border, seed) in [("occ", true, false, 3), ("border", false, true, 4)] {
+        let s = shot(Lidar3dModel::Avia, seed, occluded, at_border);
+        let dir = shot_dir(name, &s);
+        let v = calibrate_json(&dir, &[]);
+        let rot = v["rotation_error_deg"].as_f64().unwrap();
+        let trans = v["translation_error_cm"].as_f64().unwrap();
+        assert!(
+            rot < 0.3 && trans < 3.0,
+            "{name}: {rot:.3} deg, {trans:.2} cm"
+        );
+    }
+}
+
+#[test]
+fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
+    let dir = std::env::temp_dir().join(format!("lidarcam-intr-{}", std::process::id()));
+    let (ok, _, err) = lidarcam(&[
+        "sim",
+        "intrinsics",
+        "--views",
+        "10",
+        "--seed",
+        "5",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let images: Vec<String> = (0..10)
+        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
+        .collect();
+    let mut args = vec![
+        "calibrate",
+        "intrinsics",
+        "--board",
+        "9x6",
+        "--square",
+        "0.05",
+        "--json",
+        "--images",
+    ];
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let truth = lidarcam::sim::checkerboard::checkerboard_camera().intrinsics;
+    for (key, t) in [("fx", truth.fx), ("fy", truth.fy)] {
+        let e = v[key].as_f64().unwrap();
+        assert!((e - t).abs() / t < 0.005, "{key} {e:.2} vs {t:.2}");
+    }
+    assert_eq!(v["images_used"], 10);
+    assert_eq!(v["distortion"].as_array().unwrap().len(), 5);
+    assert!(v["rms_px"].as_f64().unwrap() < 0.3);
+}
+
+#[test]
+fn bad_checkerboard_input_is_refused_clearly() {
+    let s = shot(Lidar3dModel::Avia, 1, false, false);
+    let dir = shot_dir("bad", &s);
+    let rig = dir.join("rig.toml");
+    let run = |rig: &Path, cloud: &Path, image: &Path| {
+        lidarcam(&[
+            "calibrate",
+            "checkerboard",
+            "--rig",
+            rig.to_str().unwrap(),
+            "--cloud",
+            cloud.to_str().unwrap(),
+            "--image",
+            image.to_str().unwrap(),
+        ])
+    };
+    // An image with no board: a blank one of the right size.
+    let blank = dir.join("blank.png");
+    image::RgbImage::from_pixel(1920, 1200, image::Rgb([120, 120, 120]))
+        .save(&blank)
+        .unwrap();
+    let (ok, _, err) = run(&rig, &dir.join("cloud.pcd"), &blank);
+    assert!(!ok && err.contains("camera image"), "{err}");
+    // A cloud with no board: the points far from the board only.
+    let far = s
+        .cloud
+        .filter(|k| s.cloud.points[k].x > 3.2 || s.cloud.points[k].z < 0.0);
+    let far_path = dir.join("no-board.pcd");
+    lidarcam::pointcloud::write_cloud(&far_path, &far).unwrap();
+    let (ok, _, err) = run(&rig, &far_path, &dir.join("image.png"));
+    assert!(!ok && err.contains("LiDAR"), "{err}");
+    // A board of the wrong size in the rig.
+    let text = std::fs::read_to_string(&rig).unwrap();
+    let wrong = dir.join("wrong-board.toml");
+    std::fs::write(&wrong, text.replace("inner_cols = 9", "inner_cols = 7")).unwrap();
+    let (ok, _, err) = run(&wrong, &dir.join("cloud.pcd"), &dir.join("image.png"));
+    assert!(!ok, "a 7x6 board must not calibrate a 9x6 shot");
+    assert!(!err.contains("panicked"), "{err}");
+    // A PCD whose header claims more points than it holds.
+    let lying = dir.join("lying.pcd");
+    std::fs::write(
+        &lying,
+        "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 1000\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1000\nDATA ascii\n1 2 3 4\n",
+    )
+    .unwrap();
+    let (ok, _, err) = run(&rig, &lying, &dir.join("image.png"));
+    assert!(!ok && err.contains("lying.pcd"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn compare_reports_every_method_with_its_fields() {
+    let (ok, out, err) = lidarcam(&["compare", "--seed", "2", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let methods = v["methods"].as_array().unwrap();
+    assert!(methods.len() >= 6, "{v}");
+    for m in methods {
+        for key in [
+            "name",
+            "heldout_rms_px",
+            "rotation_error_deg",
+            "translation_error_cm",
+            "seconds",
+        ] {
+            assert!(m.get(key).is_some(), "{key} missing in {m}");
+        }
+    }
+    let fitted = methods
+        .iter()
+        .find(|m| m["name"].as_str().unwrap().contains("pattern fit"))
+        .unwrap();
+    assert!(
+        fitted["rotation_error_deg"].as_f64().unwrap() < 0.3,
+        "{fitted}"
+    );
+}
