@@ -41,12 +41,20 @@ fn main() {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/checkerboard-bench");
     std::fs::create_dir_all(&out_dir).expect("bench output folder");
     let mut stages: [Vec<f64>; 4] = Default::default();
+    let mut camera_rms = Vec::new();
     let mut rows = Vec::new();
     for &seed in &seeds {
         let shot = simulate_checkerboard(&CheckerboardSimConfig::new(Lidar3dModel::Avia, seed));
         shot.image
             .save(out_dir.join(format!("{seed:02}.png")))
             .expect("image written");
+        let truth_csv: String = shot
+            .truth
+            .corners
+            .iter()
+            .map(|c| format!("{},{},{},{}\n", c.i, c.j, c.camera_px[0], c.camera_px[1]))
+            .collect();
+        std::fs::write(out_dir.join(format!("{seed:02}.csv")), truth_csv).expect("truth written");
         let cam = shot.rig.cameras[0].model().expect("intrinsics");
         let board = shot.truth.board;
         let spec = BoardSpec {
@@ -80,8 +88,24 @@ fn main() {
         // Stage timings (fitted corners).
         let t = Instant::now();
         let gray = gray_f32(&image::DynamicImage::ImageRgb8(shot.image.clone()));
-        let _ = detect_checkerboard(&gray, &spec, &DetectOptions::camera());
+        let det = detect_checkerboard(&gray, &spec, &DetectOptions::camera());
         stages[0].push(t.elapsed().as_secs_f64() * 1e3);
+        if let Ok(det) = det {
+            let errors: Vec<f64> = det
+                .corners
+                .iter()
+                .map(|c| {
+                    shot.truth
+                        .corners
+                        .iter()
+                        .map(|t| {
+                            (c.pixel - nalgebra::Point2::new(t.camera_px[0], t.camera_px[1])).norm()
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .collect();
+            camera_rms.push(lidarcam::geometry::rms(errors.iter().copied()));
+        }
         let t = Instant::now();
         let img = intensity_image(&shot.cloud, &projection);
         stages[1].push(t.elapsed().as_secs_f64() * 1e3);
@@ -124,7 +148,12 @@ fn main() {
         median(&mut stages[2])
     );
     println!(
-        "camera images for tools/opencv_chessboard.py: {}",
+        "camera corners against the truth: median RMS {:.4} px over {} images",
+        median(&mut camera_rms),
+        camera_rms.len()
+    );
+    println!(
+        "camera images and truth CSVs for tools/opencv_chessboard.py: {}",
         out_dir.display()
     );
 }

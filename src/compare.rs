@@ -150,7 +150,10 @@ pub fn compare(seed: u64, dir: &Path) -> Result<Comparison, String> {
     let truth_pose = shot.truth.camera_from_lidar();
     let nominal = cam_spec.base_from_camera().inverse() * mast_lidar();
     for (method, label) in [
-        (LidarCorners::Fitted, "checkerboard, pattern fit (avia)"),
+        (
+            LidarCorners::Fitted,
+            "checkerboard, board pose fitted to all points (avia)",
+        ),
         (
             LidarCorners::Lifted,
             "checkerboard, lifted corners as in the paper (avia)",

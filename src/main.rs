@@ -132,6 +132,10 @@ enum SimCommand {
         /// LiDAR integration time (frames merged), seconds.
         #[arg(long, default_value_t = 1.0)]
         duration: f64,
+        /// Shot number: shots of one seed share the rig (the truth extrinsic) with the board
+        /// placed anew, for joint calibration from several shots.
+        #[arg(long, default_value_t = 0)]
+        shot: u64,
     },
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
@@ -366,9 +370,10 @@ fn run() -> Result<()> {
                     occluded,
                     at_border,
                     duration,
+                    shot,
                 },
         } => cli::checkerboard::run_sim_checkerboard(
-            lidar, seed, out, occluded, at_border, duration,
+            lidar, seed, shot, out, occluded, at_border, duration,
         )?,
         Command::Sim {
             what: SimCommand::Contours { count, seed, out },

@@ -85,47 +85,57 @@ fn camera_corners_match_the_truth_to_a_tenth_of_a_pixel() {
     }
 }
 
-#[test]
-fn occluded_board_gives_every_visible_corner_and_invents_none() {
-    let s = shot(Lidar3dModel::Avia, 3, true, false);
+/// Detects the board of a partly hidden shot in its camera image and checks that every
+/// detected corner is a true one (within `tolerance_px`; the index offset of a partial board is
+/// resolved later, from its surroundings) and that all truly visible corners but
+/// `allowed_missing` are found.
+fn check_partial_board(s: &CheckerboardShot, tolerance_px: f64, allowed_missing: usize, why: &str) {
     let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
-    let board = spec(&s);
-    let det = detect_checkerboard(&gray, &board, &DetectOptions::camera()).unwrap();
-    let visible: Vec<_> = s
+    let det = detect_checkerboard(&gray, &spec(s), &DetectOptions::camera()).unwrap();
+    let visible: Vec<Point2<f64>> = s
         .truth
         .corners
         .iter()
         .filter(|c| c.camera_visible)
+        .map(|c| Point2::new(c.camera_px[0], c.camera_px[1]))
         .collect();
-    assert!(visible.len() < 45, "the pole hides part of the board");
-    // Every detected corner is a true corner, within a pixel, under at least one placement
-    // (the index offset of a partial board is resolved later, from its surroundings).
-    let truth_px: Vec<Point2<f64>> = s
-        .truth
-        .corners
-        .iter()
-        .map(|t| Point2::new(t.camera_px[0], t.camera_px[1]))
-        .collect();
+    assert!(visible.len() < 45, "{why}");
     for c in &det.corners {
-        let nearest = truth_px
+        let nearest = s
+            .truth
+            .corners
             .iter()
-            .map(|t| (t - c.pixel).norm())
+            .map(|t| (Point2::new(t.camera_px[0], t.camera_px[1]) - c.pixel).norm())
             .fold(f64::INFINITY, f64::min);
         assert!(
-            nearest < 1.0,
+            nearest < tolerance_px,
             "invented corner at {} ({nearest:.2} px from any true one)",
             c.pixel
         );
     }
-    for v in &visible {
-        let t = Point2::new(v.camera_px[0], v.camera_px[1]);
-        assert!(
-            det.corners.iter().any(|c| (c.pixel - t).norm() < 1.0),
-            "visible corner ({}, {}) at {t} not found",
-            v.i,
-            v.j
-        );
-    }
+    let found = visible
+        .iter()
+        .filter(|t| {
+            det.corners
+                .iter()
+                .any(|c| (c.pixel - *t).norm() < tolerance_px)
+        })
+        .count();
+    assert!(
+        found + allowed_missing >= visible.len(),
+        "{found} of {} visible corners found",
+        visible.len()
+    );
+}
+
+#[test]
+fn occluded_board_gives_every_visible_corner_and_invents_none() {
+    check_partial_board(
+        &shot(Lidar3dModel::Avia, 3, true, false),
+        1.0,
+        0,
+        "the pole hides part of the board",
+    );
 }
 
 #[test]
@@ -173,25 +183,33 @@ fn intensity_image_corners_match_the_truth() {
     }
 }
 
-fn calibrate_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
-    let rig = dir.join("rig.toml");
-    let cloud = dir.join("cloud.pcd");
-    let image = dir.join("image.png");
+/// Runs `calibrate checkerboard --json` on one shot and parses its output.
+fn calibrate_shot(rig: &str, cloud: &str, image: &str, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
         "calibrate",
         "checkerboard",
         "--rig",
-        rig.to_str().unwrap(),
+        rig,
         "--cloud",
-        cloud.to_str().unwrap(),
+        cloud,
         "--image",
-        image.to_str().unwrap(),
+        image,
         "--json",
     ];
     args.extend_from_slice(extra);
     let (ok, out, err) = lidarcam(&args);
     assert!(ok, "calibrate checkerboard failed: {err}");
     serde_json::from_str(&out).unwrap()
+}
+
+fn calibrate_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    let path = |name: &str| dir.join(name).display().to_string();
+    calibrate_shot(
+        &path("rig.toml"),
+        &path("cloud.pcd"),
+        &path("image.png"),
+        extra,
+    )
 }
 
 #[test]
@@ -352,10 +370,100 @@ fn compare_reports_every_method_with_its_fields() {
     }
     let fitted = methods
         .iter()
-        .find(|m| m["name"].as_str().unwrap().contains("pattern fit"))
+        .find(|m| m["name"].as_str().unwrap().contains("fitted"))
         .unwrap();
     assert!(
         fitted["rotation_error_deg"].as_f64().unwrap() < 0.3,
         "{fitted}"
+    );
+}
+
+#[test]
+fn camera_border_board_gives_true_corners_only() {
+    // Corners within a few pixels of the image edge may be missed (their squares are cut).
+    check_partial_board(
+        &shot(Lidar3dModel::Avia, 4, false, true),
+        0.5,
+        3,
+        "the image border cuts the board",
+    );
+}
+
+#[test]
+fn several_shots_calibrate_jointly_and_frames_merge() {
+    let mut dirs = Vec::new();
+    for k in 0..3 {
+        let mut config = CheckerboardSimConfig::new(Lidar3dModel::Avia, 11);
+        config.shot = k;
+        let s = simulate_checkerboard(&config);
+        dirs.push(shot_dir(&format!("joint-{k}"), &s));
+    }
+    // Shots of one seed share the truth extrinsic.
+    let truth0 = std::fs::read_to_string(dirs[0].join("truth.toml")).unwrap();
+    let truth2 = std::fs::read_to_string(dirs[2].join("truth.toml")).unwrap();
+    let pose_line = |t: &str| {
+        t.lines()
+            .skip_while(|l| !l.starts_with("[camera_from_lidar]"))
+            .nth(1)
+            .map(str::to_string)
+    };
+    assert_eq!(pose_line(&truth0), pose_line(&truth2));
+    let arg = |name: &str| -> Vec<String> {
+        dirs.iter()
+            .map(|d| d.join(name).display().to_string())
+            .collect()
+    };
+    let (clouds, images) = (arg("cloud.pcd"), arg("image.png"));
+    let rig = dirs[0].join("rig.toml").display().to_string();
+    let mut args = vec![
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig.as_str(),
+        "--json",
+        "--cloud",
+    ];
+    args.extend(clouds.iter().map(String::as_str));
+    args.push("--image");
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["shots"].as_array().unwrap().len(), 3);
+    assert!(v["corners_used"].as_u64().unwrap() >= 120);
+    let rot = v["rotation_error_deg"].as_f64().unwrap();
+    let trans = v["translation_error_cm"].as_f64().unwrap();
+    assert!(
+        rot < 0.1 && trans < 0.5,
+        "joint: {rot:.3} deg, {trans:.2} cm"
+    );
+
+    // One shot's cloud split in two frames by time merges back (comma), and a time window
+    // of the first half still calibrates.
+    let cloud = lidarcam::pointcloud::read_cloud(&dirs[0].join("cloud.pcd")).unwrap();
+    let first = cloud.time_window(0.0, 0.5);
+    let second = cloud.time_window(0.5, 0.5);
+    assert!(first.len() > 100_000 && first.len() + second.len() == cloud.len());
+    let (a, b) = (dirs[0].join("first.pcd"), dirs[0].join("second.pcd"));
+    lidarcam::pointcloud::write_cloud(&a, &first).unwrap();
+    lidarcam::pointcloud::write_cloud(&b, &second).unwrap();
+    let merged = format!("{},{}", a.display(), b.display());
+    let whole = calibrate_json(&dirs[0], &[]);
+    let m = calibrate_shot(&rig, &merged, &images[0], &[]);
+    assert_eq!(
+        m["shots"][0]["board_points"],
+        whole["shots"][0]["board_points"]
+    );
+    assert!(
+        (m["rotation_error_deg"].as_f64().unwrap() - whole["rotation_error_deg"].as_f64().unwrap())
+            .abs()
+            < 1e-6
+    );
+    let h = calibrate_shot(&rig, &clouds[0], &images[0], &["--window", "0.5"]);
+    let half = h["shots"][0]["board_points"].as_u64().unwrap();
+    let full = whole["shots"][0]["board_points"].as_u64().unwrap();
+    assert!(
+        half < full * 6 / 10 && half > full * 4 / 10,
+        "window: {half} of {full} board points"
     );
 }

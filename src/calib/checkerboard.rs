@@ -931,3 +931,47 @@ pub fn colour_cloud(
     out.intensity = intensity;
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fewer_than_four_correspondences_are_refused() {
+        let cam = crate::sim::checkerboard::checkerboard_camera();
+        let c = |i: usize| Correspondence {
+            board: (i, 0),
+            lidar_xyz: Point3::new(2.0, 0.05 * i as f64, 0.0),
+            pixel: Point2::new(900.0 + 10.0 * i as f64, 600.0),
+        };
+        let shot = |n: usize| ShotAnalysis {
+            camera_corners: n,
+            lidar_corners: n,
+            matched: n,
+            correspondences: (0..n).map(c).collect(),
+            missing: Vec::new(),
+            unmatched_lidar: 0,
+            camera_cue: PlacementCue::Unique,
+            lidar_cue: PlacementCue::Unique,
+            plane: Plane {
+                normal: nalgebra::Unit::new_normalize(nalgebra::Vector3::x()),
+                offset: 2.0,
+            },
+            board_points: 0,
+            measured_square_m: 0.05,
+            pattern: None,
+            board_pose: None,
+            lidar_method: LidarCorners::Lifted,
+        };
+        let err = solve(&cam, &[shot(3)]).unwrap_err();
+        assert!(
+            matches!(err, CheckerboardError::TooFewMatches { matched: 3, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("at least 4"));
+        assert!(matches!(
+            solve(&cam, &[]),
+            Err(CheckerboardError::TooFewMatches { matched: 0, .. })
+        ));
+    }
+}

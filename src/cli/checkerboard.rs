@@ -23,6 +23,7 @@ use lidarcam::sim::checkerboard::{
 pub fn run_sim_checkerboard(
     model: Lidar3dModel,
     seed: u64,
+    shot_number: u64,
     out: PathBuf,
     occluded: bool,
     at_border: bool,
@@ -30,6 +31,7 @@ pub fn run_sim_checkerboard(
 ) -> Result<()> {
     let start = Instant::now();
     let mut config = CheckerboardSimConfig::new(model, seed);
+    config.shot = shot_number;
     config.occluded = occluded;
     config.at_border = at_border;
     config.duration_s = duration;

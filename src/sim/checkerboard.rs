@@ -34,7 +34,11 @@ use crate::sim::{Material, Scene};
 #[derive(Debug, Clone, PartialEq)]
 pub struct CheckerboardSimConfig {
     pub model: Lidar3dModel,
+    /// Seed of the rig (the sensors' true mounting) and, for shot 0, of the scene.
     pub seed: u64,
+    /// Shot number: shots of one seed share the rig, with the board elsewhere each time, so
+    /// several of them calibrate one extrinsic jointly. Default 0.
+    pub shot: u64,
     /// LiDAR integration time, seconds (frames merged). Default 1.
     pub duration_s: f64,
     /// Put a pole in front of the board hiding about 30% of it.
@@ -62,6 +66,7 @@ impl CheckerboardSimConfig {
         CheckerboardSimConfig {
             model,
             seed,
+            shot: 0,
             duration_s: 1.0,
             occluded: false,
             at_border: false,
@@ -97,6 +102,8 @@ pub struct TruthCorner {
 pub struct CheckerboardTruth {
     pub model: Lidar3dModel,
     pub seed: u64,
+    #[serde(default)]
+    pub shot: u64,
     pub occluded: bool,
     pub at_border: bool,
     pub board: CheckerboardSpec,
@@ -308,6 +315,12 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
     };
     let lidar_nominal = config.lidar_nominal.unwrap_or_else(nominal_lidar);
     let base_from_lidar = perturbed(&lidar_nominal, &mut rng);
+    if config.shot > 0 {
+        // The same rig, a new scene.
+        rng = ChaCha8Rng::seed_from_u64(
+            config.seed ^ config.shot.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+    }
     let board = config.board;
     let projection = config.model.default_projection();
     let camera_from_base = base_from_camera.inverse();
@@ -488,6 +501,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
     let truth = CheckerboardTruth {
         model: config.model,
         seed: config.seed,
+        shot: config.shot,
         occluded: config.occluded,
         at_border: config.at_border,
         board,
