@@ -136,6 +136,25 @@ fn opt(v: Option<f64>, digits: usize) -> String {
         .unwrap_or_else(|| "-".into())
 }
 
+/// The robot as a simulated session built it: `rig` with the session's true mounting of the
+/// camera and of every LiDAR (and the board as built), so that a drive simulated with it sees
+/// the world through the same sensors that were calibrated.
+pub fn as_built_rig(rig: &Rig, truth: &crate::session::VBoardTruth) -> Rig {
+    let mut out = rig.clone();
+    for c in out.cameras.iter_mut().filter(|c| c.name == truth.camera) {
+        c.base_from_camera = truth.base_from_camera;
+        c.intrinsics = Some(truth.intrinsics);
+    }
+    for l in out.lidars.iter_mut() {
+        if let Some(t) = truth.lidars.iter().find(|t| t.name == l.name) {
+            l.base_from_lidar = t.base_from_lidar;
+            l.model = t.model;
+        }
+    }
+    out.vboard = Some(truth.board.clone());
+    out
+}
+
 /// A short human-readable summary of a report.
 pub fn summary_table(report: &VBoardReport) -> String {
     let mut s = String::new();

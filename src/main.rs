@@ -53,6 +53,8 @@ enum Command {
         #[command(subcommand)]
         what: CalibrateCommand,
     },
+    /// Build a 3D map of the objects in a log: heights, postures, virtual points.
+    Map(cli::map::MapArgs),
     /// RPLiDAR devices: information, scans, an emulator, offline decoding of captures.
     Lidar {
         #[command(subcommand)]
@@ -183,6 +185,14 @@ enum SimCommand {
         /// Range noise: what real units typically show, or the datasheet's bound.
         #[arg(long, value_enum, default_value_t = NoiseLevel::Typical)]
         noise: NoiseLevel,
+        /// Build the robot exactly as the rig says (by default the camera and LiDARs are
+        /// mounted a little off, as on a real robot, and the truth says by how much).
+        #[arg(long)]
+        exact_mounting: bool,
+        /// Also write the robot as built (the rig with the true mounting), to simulate a drive
+        /// of the same robot with `sim drive --rig`.
+        #[arg(long)]
+        as_built_rig: Option<PathBuf>,
     },
 }
 
@@ -264,6 +274,7 @@ fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Lidar { what } => cli::lidar::run(what)?,
+        Command::Map(args) => cli::map::run(args)?,
         Command::Record {
             rig,
             out,
@@ -443,6 +454,8 @@ fn run() -> Result<()> {
                     scans,
                     lidar_model,
                     noise,
+                    exact_mounting,
+                    as_built_rig,
                 },
         } => {
             let rig_file = Rig::load(&rig)?;
@@ -450,12 +463,24 @@ fn run() -> Result<()> {
             cfg.scans_per_pose = scans;
             cfg.lidar_model = lidar_model;
             cfg.lidar_noise = noise;
+            cfg.perturb_mounting = !exact_mounting;
             if poses == 0 {
                 bail!("--poses must be at least 1");
             }
             let sim = simulate_vboard_session(&rig_file, &cfg).context("simulating the session")?;
             Session::write(&out, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
                 .context("writing the session")?;
+            if let Some(path) = &as_built_rig {
+                lidarcam::demo::as_built_rig(&rig_file, &sim.truth)
+                    .save(
+                        path,
+                        &format!(
+                            "The robot as simulated in {} (seed {seed}): the true mounting.",
+                            out.display()
+                        ),
+                    )
+                    .context("writing the as-built rig")?;
+            }
             println!(
                 "wrote {} poses to {} (truth in {})",
                 poses,

@@ -13,7 +13,7 @@ use lidarcam::log::rosbag1::BagWriter;
 use lidarcam::log::{LogReader, LogWriter};
 use lidarcam::rig::default_rig;
 use lidarcam::sim::Scene;
-use lidarcam::sim::drive::{DriveConfig, Trajectory, drive_scene, simulate_drive};
+use lidarcam::sim::drive::{DRIVE_START, DriveConfig, Trajectory, drive_scene, simulate_drive};
 use lidarcam::sim::lidar::{Spin, simulate_revolution};
 use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
@@ -440,9 +440,9 @@ fn sim_drive_logs_agree_with_their_truth() {
     cfg.camera_fps = 2.0;
     let report = simulate_drive(&rig, &cfg, &out).unwrap();
     assert!(report.objects.len() >= 3);
-    let (scene, objects) = drive_scene(cfg.seed, cfg.seconds * cfg.speed_mps);
+    let trajectory = Trajectory::new(cfg.seconds + 1.0, cfg.speed_mps, DRIVE_START);
+    let (scene, objects) = drive_scene(cfg.seed, &trajectory, cfg.seconds);
     assert_eq!(objects, report.objects);
-    let trajectory = Trajectory::new(cfg.seconds + 1.0, cfg.speed_mps, (-2.5, 0.0, 0.0));
     let mut r = LogReader::open(&out).unwrap();
     let (mut scans, mut images, mut odom, mut truth_json) = (0, 0, Vec::new(), None);
     while let Some(m) = r.next_message() {

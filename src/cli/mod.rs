@@ -4,3 +4,4 @@ pub mod checkerboard;
 pub mod contour;
 pub mod lidar;
 pub mod log;
+pub mod map;

@@ -348,6 +348,11 @@ impl<R: Read + Seek> McapReader<R> {
         &self.damage
     }
 
+    /// How far reading has got: the next record's offset, and the file's length.
+    pub fn progress(&self) -> (u64, u64) {
+        (self.pos.min(self.len), self.len)
+    }
+
     pub fn skipped_bytes(&self) -> u64 {
         self.damage.iter().map(|d| d.skipped_bytes).sum()
     }

@@ -14,7 +14,7 @@
 //!
 //! # Why a hand-written codec
 //!
-//! There are six fixed message types. serde-based CDR crates need workarounds for `float64[36]`
+//! There are a dozen fixed message types. serde-based CDR crates need workarounds for `float64[36]`
 //! (serde's derives stop at 32-element arrays) and hide the alignment rules, which are exactly
 //! the part that has to match rosbag2 byte for byte. The small `Enc`/`Dec` pair below states
 //! each rule once, serves both wire formats (they differ only in alignment, string terminators
@@ -283,6 +283,152 @@ pub struct OdometryMsg {
     pub child_frame_id: String,
     pub pose: PoseWithCovarianceMsg,
     pub twist: TwistWithCovarianceMsg,
+}
+
+/// `builtin_interfaces/msg/Duration` (ROS 2), also used for the ROS 1 `duration` primitive.
+///
+/// ROS 1 stores `nsecs` as `i32`; encoding to ROS 1 reinterprets `nanosec`'s bits (as
+/// [`Time`] does with `sec`), so every value round-trips.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
+pub struct DurationMsg {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+/// `std_msgs/ColorRGBA`: each channel in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ColorRgbaMsg {
+    pub r: f32,
+    pub g: f32,
+    pub b: f32,
+    pub a: f32,
+}
+
+/// `sensor_msgs/PointField`: one field of a [`PointCloud2Msg`] point record.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PointFieldMsg {
+    pub name: String,
+    /// Byte offset from the start of the point record.
+    pub offset: u32,
+    /// One of the `INT8` .. `FLOAT64` constants.
+    pub datatype: u8,
+    /// Elements in the field (1 for a scalar).
+    pub count: u32,
+}
+
+impl PointFieldMsg {
+    pub const INT8: u8 = 1;
+    pub const UINT8: u8 = 2;
+    pub const INT16: u8 = 3;
+    pub const UINT16: u8 = 4;
+    pub const INT32: u8 = 5;
+    pub const UINT32: u8 = 6;
+    pub const FLOAT32: u8 = 7;
+    pub const FLOAT64: u8 = 8;
+}
+
+/// `sensor_msgs/PointCloud2`: points as packed records described by `fields`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PointCloud2Msg {
+    pub header: Header,
+    /// 1 for an unordered cloud.
+    pub height: u32,
+    /// Points per row (all points for an unordered cloud).
+    pub width: u32,
+    pub fields: Vec<PointFieldMsg>,
+    pub is_bigendian: bool,
+    /// Bytes per point record.
+    pub point_step: u32,
+    /// Bytes per row.
+    pub row_step: u32,
+    /// `row_step × height` bytes.
+    pub data: Vec<u8>,
+    /// True if no point is invalid (NaN).
+    pub is_dense: bool,
+}
+
+/// `visualization_msgs/UVCoordinate` (ROS 2 only): a texture coordinate in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UvCoordinateMsg {
+    pub u: f32,
+    pub v: f32,
+}
+
+/// `visualization_msgs/MeshFile` (ROS 2 only): a mesh sent inside the message.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MeshFileMsg {
+    pub filename: String,
+    pub data: Vec<u8>,
+}
+
+/// `visualization_msgs/Marker`, with every field of ROS 2 Humble's definition.
+///
+/// ROS 1 (Noetic) has no `texture_resource`, `texture`, `uv_coordinates` or `mesh_file`: the
+/// ROS 1 encoding leaves them out, and decoding ROS 1 gives their defaults.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MarkerMsg {
+    pub header: Header,
+    pub ns: String,
+    pub id: i32,
+    /// The `type` field (a Rust keyword): one of the shape constants (`CUBE`, ...).
+    pub type_: i32,
+    /// `ADD`, `DELETE` or `DELETEALL`.
+    pub action: i32,
+    pub pose: PoseMsg,
+    /// `[x, y, z]` size, metres (its meaning depends on the type).
+    pub scale: [f64; 3],
+    pub color: ColorRgbaMsg,
+    /// Zero: forever.
+    pub lifetime: DurationMsg,
+    pub frame_locked: bool,
+    pub points: Vec<[f64; 3]>,
+    pub colors: Vec<ColorRgbaMsg>,
+    pub texture_resource: String,
+    pub texture: CompressedImageMsg,
+    pub uv_coordinates: Vec<UvCoordinateMsg>,
+    pub text: String,
+    pub mesh_resource: String,
+    pub mesh_file: MeshFileMsg,
+    pub mesh_use_embedded_materials: bool,
+}
+
+impl MarkerMsg {
+    pub const ARROW: i32 = 0;
+    pub const CUBE: i32 = 1;
+    pub const SPHERE: i32 = 2;
+    pub const CYLINDER: i32 = 3;
+    pub const LINE_STRIP: i32 = 4;
+    pub const LINE_LIST: i32 = 5;
+    pub const CUBE_LIST: i32 = 6;
+    pub const SPHERE_LIST: i32 = 7;
+    pub const POINTS: i32 = 8;
+    pub const TEXT_VIEW_FACING: i32 = 9;
+    pub const MESH_RESOURCE: i32 = 10;
+    pub const TRIANGLE_LIST: i32 = 11;
+    pub const ADD: i32 = 0;
+    pub const MODIFY: i32 = 0;
+    pub const DELETE: i32 = 2;
+    pub const DELETEALL: i32 = 3;
+}
+
+/// `visualization_msgs/MarkerArray`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MarkerArrayMsg {
+    pub markers: Vec<MarkerMsg>,
+}
+
+/// `geometry_msgs/PoseStamped`: a pose in `header.frame_id`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PoseStampedMsg {
+    pub header: Header,
+    pub pose: PoseMsg,
+}
+
+/// `nav_msgs/Path`: poses in order, each with its own header.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PathMsg {
+    pub header: Header,
+    pub poses: Vec<PoseStampedMsg>,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -578,6 +724,217 @@ const ODOMETRY_ROS2: &str = concat!(
     time2!()
 );
 
+macro_rules! duration2 {
+    () => {
+        "int32 sec\nuint32 nanosec\n"
+    };
+}
+macro_rules! color_rgba {
+    () => {
+        "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"
+    };
+}
+macro_rules! point_field {
+    () => {
+        "uint8 INT8    = 1\nuint8 UINT8   = 2\nuint8 INT16   = 3\nuint8 UINT16  = 4\n\
+         uint8 INT32   = 5\nuint8 UINT32  = 6\nuint8 FLOAT32 = 7\nuint8 FLOAT64 = 8\n\
+         string name\nuint32 offset\nuint8  datatype\nuint32 count\n"
+    };
+}
+macro_rules! cloud2_fields {
+    () => {
+        "uint32 height\nuint32 width\nPointField[] fields\nbool    is_bigendian\n\
+         uint32  point_step\nuint32  row_step\nuint8[] data\nbool is_dense\n"
+    };
+}
+// Noetic's Marker.msg: uint8 constants, `duration`, and none of Humble's texture/mesh fields.
+macro_rules! marker1 {
+    () => {
+        "uint8 ARROW=0\nuint8 CUBE=1\nuint8 SPHERE=2\nuint8 CYLINDER=3\nuint8 LINE_STRIP=4\n\
+         uint8 LINE_LIST=5\nuint8 CUBE_LIST=6\nuint8 SPHERE_LIST=7\nuint8 POINTS=8\n\
+         uint8 TEXT_VIEW_FACING=9\nuint8 MESH_RESOURCE=10\nuint8 TRIANGLE_LIST=11\n\n\
+         uint8 ADD=0\nuint8 MODIFY=0\nuint8 DELETE=2\nuint8 DELETEALL=3\n\n\
+         Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_msgs/Pose pose\n\
+         geometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\nduration lifetime\n\
+         bool frame_locked\ngeometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] colors\n\
+         string text\nstring mesh_resource\nbool mesh_use_embedded_materials\n"
+    };
+}
+// Humble's Marker.msg (no ARROW_STRIP: that constant came after Humble).
+macro_rules! marker2 {
+    () => {
+        "int32 ARROW=0\nint32 CUBE=1\nint32 SPHERE=2\nint32 CYLINDER=3\nint32 LINE_STRIP=4\n\
+         int32 LINE_LIST=5\nint32 CUBE_LIST=6\nint32 SPHERE_LIST=7\nint32 POINTS=8\n\
+         int32 TEXT_VIEW_FACING=9\nint32 MESH_RESOURCE=10\nint32 TRIANGLE_LIST=11\n\n\
+         int32 ADD=0\nint32 MODIFY=0\nint32 DELETE=2\nint32 DELETEALL=3\n\n\
+         std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\n\
+         geometry_msgs/Pose pose\ngeometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\n\
+         builtin_interfaces/Duration lifetime\nbool frame_locked\n\
+         geometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] colors\n\
+         string texture_resource\nsensor_msgs/CompressedImage texture\n\
+         UVCoordinate[] uv_coordinates\nstring text\nstring mesh_resource\nMeshFile mesh_file\n\
+         bool mesh_use_embedded_materials\n"
+    };
+}
+macro_rules! uv_coordinate {
+    () => {
+        "float32 u\nfloat32 v\n"
+    };
+}
+macro_rules! mesh_file {
+    () => {
+        "string filename\nuint8[] data\n"
+    };
+}
+macro_rules! marker_array {
+    () => {
+        "Marker[] markers\n"
+    };
+}
+macro_rules! path1 {
+    () => {
+        "Header header\ngeometry_msgs/PoseStamped[] poses\n"
+    };
+}
+macro_rules! path2 {
+    () => {
+        "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n"
+    };
+}
+// The dependency tails shared by Marker and MarkerArray.
+macro_rules! marker1_deps {
+    () => {
+        concat!(
+            dep!("std_msgs/Header"),
+            header1!(),
+            dep!("geometry_msgs/Pose"),
+            pose!(),
+            dep!("geometry_msgs/Point"),
+            point!(),
+            dep!("geometry_msgs/Quaternion"),
+            quaternion1!(),
+            dep!("geometry_msgs/Vector3"),
+            vector3!(),
+            dep!("std_msgs/ColorRGBA"),
+            color_rgba!()
+        )
+    };
+}
+macro_rules! marker2_deps {
+    () => {
+        concat!(
+            dep!("builtin_interfaces/Duration"),
+            duration2!(),
+            dep!("geometry_msgs/Point"),
+            point!(),
+            dep!("geometry_msgs/Pose"),
+            pose!(),
+            dep!("geometry_msgs/Quaternion"),
+            quaternion2!(),
+            dep!("geometry_msgs/Vector3"),
+            vector3!(),
+            dep!("sensor_msgs/CompressedImage"),
+            "std_msgs/Header header\n",
+            cimage_fields!(),
+            dep!("std_msgs/Header"),
+            header2!(),
+            dep!("builtin_interfaces/Time"),
+            time2!(),
+            dep!("std_msgs/ColorRGBA"),
+            color_rgba!(),
+            dep!("visualization_msgs/MeshFile"),
+            mesh_file!(),
+            dep!("visualization_msgs/UVCoordinate"),
+            uv_coordinate!()
+        )
+    };
+}
+
+const POINT_CLOUD2_ROS1: &str = concat!(
+    "Header header\n",
+    cloud2_fields!(),
+    dep!("std_msgs/Header"),
+    header1!(),
+    dep!("sensor_msgs/PointField"),
+    point_field!()
+);
+const POINT_CLOUD2_ROS2: &str = concat!(
+    "std_msgs/Header header\n",
+    cloud2_fields!(),
+    dep!("sensor_msgs/PointField"),
+    point_field!(),
+    dep!("std_msgs/Header"),
+    header2!(),
+    dep!("builtin_interfaces/Time"),
+    time2!()
+);
+const MARKER_ROS1: &str = concat!(marker1!(), marker1_deps!());
+const MARKER_ROS2: &str = concat!(marker2!(), marker2_deps!());
+const MARKER_ARRAY_ROS1: &str = concat!(
+    marker_array!(),
+    dep!("visualization_msgs/Marker"),
+    marker1!(),
+    marker1_deps!()
+);
+const MARKER_ARRAY_ROS2: &str = concat!(
+    marker_array!(),
+    dep!("visualization_msgs/Marker"),
+    marker2!(),
+    marker2_deps!()
+);
+const POSE_STAMPED_ROS1: &str = concat!(
+    "Header header\nPose pose\n",
+    dep!("std_msgs/Header"),
+    header1!(),
+    dep!("geometry_msgs/Pose"),
+    pose!(),
+    dep!("geometry_msgs/Point"),
+    point!(),
+    dep!("geometry_msgs/Quaternion"),
+    quaternion1!()
+);
+const POSE_STAMPED_ROS2: &str = concat!(
+    "std_msgs/Header header\nPose pose\n",
+    dep!("geometry_msgs/Pose"),
+    pose!(),
+    dep!("geometry_msgs/Point"),
+    point!(),
+    dep!("geometry_msgs/Quaternion"),
+    quaternion2!(),
+    dep!("std_msgs/Header"),
+    header2!(),
+    dep!("builtin_interfaces/Time"),
+    time2!()
+);
+const PATH_ROS1: &str = concat!(
+    path1!(),
+    dep!("std_msgs/Header"),
+    header1!(),
+    dep!("geometry_msgs/PoseStamped"),
+    "Header header\nPose pose\n",
+    dep!("geometry_msgs/Pose"),
+    pose!(),
+    dep!("geometry_msgs/Point"),
+    point!(),
+    dep!("geometry_msgs/Quaternion"),
+    quaternion1!()
+);
+const PATH_ROS2: &str = concat!(
+    path2!(),
+    dep!("geometry_msgs/PoseStamped"),
+    "std_msgs/Header header\nPose pose\n",
+    dep!("geometry_msgs/Pose"),
+    pose!(),
+    dep!("geometry_msgs/Point"),
+    point!(),
+    dep!("geometry_msgs/Quaternion"),
+    quaternion2!(),
+    dep!("std_msgs/Header"),
+    header2!(),
+    dep!("builtin_interfaces/Time"),
+    time2!()
+);
+
 // ---------------------------------------------------------------------------------------------
 // Codec
 
@@ -618,6 +975,10 @@ impl Enc {
 
     fn u8(&mut self, v: u8) {
         self.buf.push(v);
+    }
+
+    fn bool(&mut self, v: bool) {
+        self.buf.push(u8::from(v));
     }
 
     fn u32(&mut self, v: u32) {
@@ -792,6 +1153,11 @@ impl<'a> Dec<'a> {
 
     fn u8(&mut self, field: &str) -> Result<u8, MsgError> {
         Ok(self.array::<1>(field, Part::Value)?[0])
+    }
+
+    /// Any non-zero byte is true.
+    fn bool(&mut self, field: &str) -> Result<bool, MsgError> {
+        Ok(self.u8(field)? != 0)
     }
 
     fn u32_part(&mut self, field: &str, part: Part) -> Result<u32, MsgError> {
@@ -1087,6 +1453,230 @@ impl OdometryMsg {
     }
 }
 
+impl ColorRgbaMsg {
+    fn encode(&self, e: &mut Enc) {
+        for v in [self.r, self.g, self.b, self.a] {
+            e.f32(v);
+        }
+    }
+
+    fn decode(d: &mut Dec<'_>, field: &str) -> Result<Self, MsgError> {
+        Ok(Self {
+            r: d.f32(field)?,
+            g: d.f32(field)?,
+            b: d.f32(field)?,
+            a: d.f32(field)?,
+        })
+    }
+}
+
+impl PointCloud2Msg {
+    fn encode(&self, e: &mut Enc, seq: u32) {
+        e.header(&self.header, seq);
+        e.u32(self.height);
+        e.u32(self.width);
+        e.len(self.fields.len());
+        for f in &self.fields {
+            e.string(&f.name);
+            e.u32(f.offset);
+            e.u8(f.datatype);
+            e.u32(f.count);
+        }
+        e.bool(self.is_bigendian);
+        e.u32(self.point_step);
+        e.u32(self.row_step);
+        e.u8_seq(&self.data);
+        e.bool(self.is_dense);
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        let header = d.header()?;
+        let height = d.u32("height")?;
+        let width = d.u32("width")?;
+        // Each PointField takes at least 13 bytes (length, offset, datatype, count).
+        let n = d.count("fields", Part::Count, 13)?;
+        let mut fields = Vec::new();
+        for i in 0..n {
+            d.elem = Some(("fields", i));
+            fields.push(PointFieldMsg {
+                name: d.string("name")?,
+                offset: d.u32("offset")?,
+                datatype: d.u8("datatype")?,
+                count: d.u32("count")?,
+            });
+        }
+        d.elem = None;
+        Ok(Self {
+            header,
+            height,
+            width,
+            fields,
+            is_bigendian: d.bool("is_bigendian")?,
+            point_step: d.u32("point_step")?,
+            row_step: d.u32("row_step")?,
+            data: d.u8_seq("data")?,
+            is_dense: d.bool("is_dense")?,
+        })
+    }
+}
+
+impl MarkerMsg {
+    /// ROS 1 leaves out the fields Noetic's Marker does not have.
+    fn encode(&self, e: &mut Enc, seq: u32) {
+        let cdr = e.wire == Wire::Cdr;
+        e.header(&self.header, seq);
+        e.string(&self.ns);
+        e.i32(self.id);
+        e.i32(self.type_);
+        e.i32(self.action);
+        e.f64s(&self.pose.position);
+        e.f64s(&self.pose.orientation);
+        e.f64s(&self.scale);
+        self.color.encode(e);
+        // ROS 1 `duration` nsecs is i32: the same four bytes (see `DurationMsg`).
+        e.i32(self.lifetime.sec);
+        e.u32(self.lifetime.nanosec);
+        e.bool(self.frame_locked);
+        e.len(self.points.len());
+        for p in &self.points {
+            e.f64s(p);
+        }
+        e.len(self.colors.len());
+        for c in &self.colors {
+            c.encode(e);
+        }
+        if cdr {
+            e.string(&self.texture_resource);
+            self.texture.encode(e, 0);
+            e.len(self.uv_coordinates.len());
+            for uv in &self.uv_coordinates {
+                e.f32(uv.u);
+                e.f32(uv.v);
+            }
+        }
+        e.string(&self.text);
+        e.string(&self.mesh_resource);
+        if cdr {
+            e.string(&self.mesh_file.filename);
+            e.u8_seq(&self.mesh_file.data);
+        }
+        e.bool(self.mesh_use_embedded_materials);
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        let cdr = d.wire == Wire::Cdr;
+        let mut m = Self {
+            header: d.header()?,
+            ns: d.string("ns")?,
+            id: d.i32("id")?,
+            type_: d.i32("type")?,
+            action: d.i32("action")?,
+            pose: PoseMsg {
+                position: d.f64s("pose.position")?,
+                orientation: d.f64s("pose.orientation")?,
+            },
+            scale: d.f64s("scale")?,
+            color: ColorRgbaMsg::decode(d, "color")?,
+            lifetime: DurationMsg {
+                sec: d.i32("lifetime.sec")?,
+                nanosec: d.u32("lifetime.nanosec")?,
+            },
+            frame_locked: d.bool("frame_locked")?,
+            ..Default::default()
+        };
+        let n = d.count("points", Part::Count, 24)?;
+        for _ in 0..n {
+            m.points.push(d.f64s("points")?);
+        }
+        let n = d.count("colors", Part::Count, 16)?;
+        for _ in 0..n {
+            m.colors.push(ColorRgbaMsg::decode(d, "colors")?);
+        }
+        if cdr {
+            m.texture_resource = d.string("texture_resource")?;
+            m.texture = CompressedImageMsg::decode(d)?;
+            let n = d.count("uv_coordinates", Part::Count, 8)?;
+            for _ in 0..n {
+                m.uv_coordinates.push(UvCoordinateMsg {
+                    u: d.f32("uv_coordinates")?,
+                    v: d.f32("uv_coordinates")?,
+                });
+            }
+        }
+        m.text = d.string("text")?;
+        m.mesh_resource = d.string("mesh_resource")?;
+        if cdr {
+            m.mesh_file = MeshFileMsg {
+                filename: d.string("mesh_file.filename")?,
+                data: d.u8_seq("mesh_file.data")?,
+            };
+        }
+        m.mesh_use_embedded_materials = d.bool("mesh_use_embedded_materials")?;
+        Ok(m)
+    }
+}
+
+impl MarkerArrayMsg {
+    fn encode(&self, e: &mut Enc, _seq: u32) {
+        e.len(self.markers.len());
+        for m in &self.markers {
+            m.encode(e, 0);
+        }
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        // As in TFMessage: each element takes at least a byte, and memory follows the input.
+        let n = d.count("markers", Part::Count, 1)?;
+        let mut markers = Vec::new();
+        for i in 0..n {
+            d.elem = Some(("markers", i));
+            markers.push(MarkerMsg::decode(d)?);
+        }
+        d.elem = None;
+        Ok(Self { markers })
+    }
+}
+
+impl PoseStampedMsg {
+    fn encode(&self, e: &mut Enc, seq: u32) {
+        e.header(&self.header, seq);
+        e.f64s(&self.pose.position);
+        e.f64s(&self.pose.orientation);
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        Ok(Self {
+            header: d.header()?,
+            pose: PoseMsg {
+                position: d.f64s("pose.position")?,
+                orientation: d.f64s("pose.orientation")?,
+            },
+        })
+    }
+}
+
+impl PathMsg {
+    fn encode(&self, e: &mut Enc, seq: u32) {
+        e.header(&self.header, seq);
+        e.len(self.poses.len());
+        for p in &self.poses {
+            p.encode(e, 0);
+        }
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        let header = d.header()?;
+        let n = d.count("poses", Part::Count, 1)?;
+        let mut poses = Vec::new();
+        for i in 0..n {
+            d.elem = Some(("poses", i));
+            poses.push(PoseStampedMsg::decode(d)?);
+        }
+        d.elem = None;
+        Ok(Self { header, poses })
+    }
+}
+
 /// Implements [`RosMessage`] from a type's inherent `encode`/`decode`.
 macro_rules! ros_message {
     ($ty:ty, $name:literal, $ros2:literal, $ros1:literal, $md5:literal, $def2:expr, $def1:expr) => {
@@ -1179,6 +1769,52 @@ ros_message!(
     "cd5e73d190d741a2f92e81eda573aca7",
     ODOMETRY_ROS2,
     ODOMETRY_ROS1
+);
+
+ros_message!(
+    PointCloud2Msg,
+    "PointCloud2",
+    "sensor_msgs/msg/PointCloud2",
+    "sensor_msgs/PointCloud2",
+    "1158d486dd51d683ce2f1be655c3c181",
+    POINT_CLOUD2_ROS2,
+    POINT_CLOUD2_ROS1
+);
+ros_message!(
+    MarkerMsg,
+    "Marker",
+    "visualization_msgs/msg/Marker",
+    "visualization_msgs/Marker",
+    "4048c9de2a16f4ae8e0538085ebf1b97",
+    MARKER_ROS2,
+    MARKER_ROS1
+);
+ros_message!(
+    MarkerArrayMsg,
+    "MarkerArray",
+    "visualization_msgs/msg/MarkerArray",
+    "visualization_msgs/MarkerArray",
+    "d155b9ce5188fbaf89745847fd5882d7",
+    MARKER_ARRAY_ROS2,
+    MARKER_ARRAY_ROS1
+);
+ros_message!(
+    PoseStampedMsg,
+    "PoseStamped",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/PoseStamped",
+    "d3812c3cbc69362b77dc0b19b345f8f5",
+    POSE_STAMPED_ROS2,
+    POSE_STAMPED_ROS1
+);
+ros_message!(
+    PathMsg,
+    "Path",
+    "nav_msgs/msg/Path",
+    "nav_msgs/Path",
+    "6227e2b7e9cce15051f669a5e197bbf7",
+    PATH_ROS2,
+    PATH_ROS1
 );
 
 #[cfg(test)]
@@ -1577,6 +2213,11 @@ mod tests {
         check_md5::<TransformStampedMsg>();
         check_md5::<TfMessage>();
         check_md5::<OdometryMsg>();
+        check_md5::<PointCloud2Msg>();
+        check_md5::<MarkerMsg>();
+        check_md5::<MarkerArrayMsg>();
+        check_md5::<PoseStampedMsg>();
+        check_md5::<PathMsg>();
     }
 
     /// Dependency order as the tools write it: genmsg (ROS 1) lists dependencies depth first in
@@ -1651,6 +2292,14 @@ mod tests {
                     ("builtin_interfaces/Time", _) => time2!(),
                     ("geometry_msgs/Quaternion", false) => quaternion1!(),
                     ("geometry_msgs/Quaternion", true) => quaternion2!(),
+                    ("geometry_msgs/Point", _) => point!(),
+                    ("geometry_msgs/Pose", _) => pose!(),
+                    ("geometry_msgs/Vector3", _) => vector3!(),
+                    ("std_msgs/ColorRGBA", _) => color_rgba!(),
+                    ("builtin_interfaces/Duration", _) => duration2!(),
+                    ("sensor_msgs/PointField", _) => point_field!(),
+                    ("visualization_msgs/Marker", false) => marker1!(),
+                    ("visualization_msgs/Marker", true) => marker2!(),
                     _ => continue,
                 };
                 assert_eq!(*text, canonical, "{name} in {}", M::ROS1_TYPE);
@@ -1668,5 +2317,267 @@ mod tests {
         check_definitions::<TransformStampedMsg>();
         check_definitions::<TfMessage>();
         check_definitions::<OdometryMsg>();
+        check_definitions::<PointCloud2Msg>();
+        check_definitions::<MarkerMsg>();
+        check_definitions::<MarkerArrayMsg>();
+        check_definitions::<PoseStampedMsg>();
+        check_definitions::<PathMsg>();
     }
+
+    fn cloud2() -> PointCloud2Msg {
+        let fields = ["x", "y", "z"]
+            .iter()
+            .enumerate()
+            .map(|(i, n)| PointFieldMsg {
+                name: (*n).into(),
+                offset: 4 * i as u32,
+                datatype: PointFieldMsg::FLOAT32,
+                count: 1,
+            })
+            .chain([PointFieldMsg {
+                name: "source".into(),
+                offset: 12,
+                datatype: PointFieldMsg::UINT8,
+                count: 1,
+            }])
+            .collect();
+        PointCloud2Msg {
+            header: header("odom"),
+            height: 1,
+            width: 2,
+            fields,
+            is_bigendian: false,
+            point_step: 13,
+            row_step: 26,
+            data: (0..26).collect(),
+            is_dense: true,
+        }
+    }
+
+    /// A marker with only the fields ROS 1 has set (so both encodings round-trip it).
+    fn marker(id: i32) -> MarkerMsg {
+        MarkerMsg {
+            header: header("odom"),
+            ns: "objects".into(),
+            id,
+            type_: MarkerMsg::CUBE,
+            action: MarkerMsg::ADD,
+            pose: PoseMsg {
+                position: [1.0, -2.0, 0.5],
+                orientation: [0.0, 0.0, 0.382_683_4, 0.923_879_5],
+            },
+            scale: [0.1, 0.6, 1.0],
+            color: ColorRgbaMsg {
+                r: 1.0,
+                g: 0.5,
+                b: 0.25,
+                a: 0.6,
+            },
+            lifetime: DurationMsg {
+                sec: 2,
+                nanosec: 500,
+            },
+            frame_locked: true,
+            points: vec![[1.0, 2.0, 3.0], [-1.0, 0.0, 0.5]],
+            colors: vec![ColorRgbaMsg::default()],
+            text: "3: 1.10 m".into(),
+            mesh_resource: String::new(),
+            mesh_use_embedded_materials: true,
+            ..Default::default()
+        }
+    }
+
+    /// A marker with Humble's texture and mesh fields set too.
+    fn marker_humble() -> MarkerMsg {
+        MarkerMsg {
+            texture_resource: "embedded://tex".into(),
+            texture: compressed(),
+            uv_coordinates: vec![
+                UvCoordinateMsg { u: 0.0, v: 1.0 },
+                UvCoordinateMsg { u: 0.5, v: 0.25 },
+            ],
+            mesh_file: MeshFileMsg {
+                filename: "box.stl".into(),
+                data: vec![1, 2, 3],
+            },
+            ..marker(9)
+        }
+    }
+
+    fn path() -> PathMsg {
+        PathMsg {
+            header: header("odom"),
+            poses: (0..3)
+                .map(|i| PoseStampedMsg {
+                    header: header("odom"),
+                    pose: PoseMsg {
+                        position: [f64::from(i), 0.5, 0.0],
+                        orientation: [0.0, 0.0, 0.1 * f64::from(i), 1.0],
+                    },
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn map_types_round_trip_and_reject_truncation() {
+        check(&cloud2());
+        check(&PointCloud2Msg::default());
+        check(&marker(1));
+        check(&MarkerMsg::default());
+        check(&MarkerArrayMsg {
+            markers: vec![marker(1), marker(2)],
+        });
+        check(&MarkerArrayMsg::default());
+        check(&path().poses[1]);
+        check(&path());
+        check(&PathMsg::default());
+    }
+
+    #[test]
+    fn humble_only_marker_fields_travel_in_cdr_only() {
+        let m = marker_humble();
+        let array = MarkerArrayMsg {
+            markers: vec![m.clone(), marker(2)],
+        };
+        assert_eq!(MarkerMsg::from_cdr(&m.to_cdr()).unwrap(), m);
+        assert_eq!(MarkerArrayMsg::from_cdr(&array.to_cdr()).unwrap(), array);
+        // ROS 1 drops them, and reads back their defaults.
+        assert_eq!(m.to_ros1(0), marker(9).to_ros1(0));
+        assert_eq!(MarkerMsg::from_ros1(&m.to_ros1(0)).unwrap(), marker(9));
+        // Every strict prefix of the CDR is still an error.
+        let cdr = m.to_cdr();
+        for len in 0..cdr.len() {
+            assert!(MarkerMsg::from_cdr(&cdr[..len]).is_err(), "{len}");
+        }
+    }
+
+    #[test]
+    fn point_cloud2_cdr_layout() {
+        // Header "odom": stamp at rel 0..8, frame_id length at 8, "odom\0" 12..17, pad to 20.
+        let bytes = cloud2().to_cdr();
+        let at = |rel: usize| 4 + rel;
+        assert_eq!(&bytes[at(20)..at(28)], &[1, 0, 0, 0, 2, 0, 0, 0]); // height, width
+        assert_eq!(&bytes[at(28)..at(32)], &4u32.to_le_bytes()); // 4 fields
+        // fields[0]: name length 2 ("x\0"), pad to 36, offset 0, datatype 7, pad, count 1.
+        assert_eq!(&bytes[at(32)..at(36)], &[2, 0, 0, 0]);
+        assert_eq!(&bytes[at(36)..at(38)], b"x\0");
+        assert_eq!(&bytes[at(40)..at(44)], &0u32.to_le_bytes());
+        assert_eq!(bytes[at(44)], PointFieldMsg::FLOAT32);
+        assert_eq!(&bytes[at(48)..at(52)], &1u32.to_le_bytes());
+        // The last field: is_dense, one byte, no padding after it.
+        assert_eq!(*bytes.last().unwrap(), 1);
+        let ros1 = cloud2().to_ros1(5);
+        assert_eq!(&ros1[..4], &5u32.to_le_bytes());
+        assert_eq!(*ros1.last().unwrap(), 1);
+    }
+
+    #[test]
+    fn ros1_nested_headers_get_seq_zero() {
+        // Path: seq, stamp (8), frame_id (4 + 4), pose count, then poses[0].header.seq = 0.
+        let b = path().to_ros1(77);
+        assert_eq!(&b[..4], &77u32.to_le_bytes());
+        assert_eq!(&b[20..24], &3u32.to_le_bytes());
+        assert_eq!(&b[24..28], &0u32.to_le_bytes());
+        let b = MarkerArrayMsg {
+            markers: vec![marker(1)],
+        }
+        .to_ros1(77);
+        assert_eq!(&b[..8], &[1, 0, 0, 0, 0, 0, 0, 0]);
+    }
+
+    #[test]
+    fn element_errors_name_the_sequence() {
+        let bytes = path().to_cdr();
+        let err = PathMsg::from_cdr(&bytes[..bytes.len() - 1]).unwrap_err();
+        assert!(
+            err.to_string().contains("`poses[2].pose.orientation`"),
+            "{err}"
+        );
+        let bytes = cloud2().to_cdr();
+        let mut bad = bytes.clone();
+        // fields count 4 -> absurd
+        bad[32..36].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(matches!(
+            PointCloud2Msg::from_cdr(&bad),
+            Err(MsgError::BadCount { offset: 32, .. })
+        ));
+    }
+
+    /// Each ROS 2 definition parses: every section has well-formed lines, every non-builtin
+    /// field type names a `MSG:` section that is present, and no section appears twice.
+    #[test]
+    fn ros2_definitions_parse_and_resolve() {
+        fn check2<M: RosMessage>() {
+            let (root, deps) = split_definition(M::ros2_definition());
+            let names: Vec<&str> = deps.iter().map(|(n, _)| *n).collect();
+            let unique: BTreeSet<&str> = names.iter().copied().collect();
+            assert_eq!(unique.len(), names.len(), "{}: {names:?}", M::ROS2_TYPE);
+            let root_name = M::ROS1_TYPE;
+            for (name, text) in std::iter::once((root_name, root)).chain(deps.iter().copied()) {
+                assert!(text.ends_with('\n'), "{name}");
+                assert!(!text.contains("MSG:"), "{name}");
+                let pkg = name.split('/').next().unwrap();
+                let (fields, constants) = parse_msg(text);
+                for (ty, _, value) in constants {
+                    assert!(!value.is_empty(), "{name}: constant of {ty}");
+                }
+                for (ty, field) in fields {
+                    let bare = ty.split('[').next().unwrap();
+                    if ROS2_BUILTINS.contains(&bare) {
+                        continue;
+                    }
+                    let full = resolve(ty, pkg);
+                    assert!(
+                        names.contains(&full.as_str()),
+                        "{}: {name}.{field} needs {full}",
+                        M::ROS2_TYPE
+                    );
+                }
+            }
+        }
+        check2::<PointCloud2Msg>();
+        check2::<MarkerMsg>();
+        check2::<MarkerArrayMsg>();
+        check2::<PoseStampedMsg>();
+        check2::<PathMsg>();
+        check2::<OdometryMsg>();
+        // The field lists that matter to readers.
+        let (root, _) = split_definition(MarkerMsg::ros2_definition());
+        let (fields, _) = parse_msg(root);
+        let names: Vec<&str> = fields.iter().map(|(_, n)| *n).collect();
+        assert_eq!(
+            names,
+            [
+                "header",
+                "ns",
+                "id",
+                "type",
+                "action",
+                "pose",
+                "scale",
+                "color",
+                "lifetime",
+                "frame_locked",
+                "points",
+                "colors",
+                "texture_resource",
+                "texture",
+                "uv_coordinates",
+                "text",
+                "mesh_resource",
+                "mesh_file",
+                "mesh_use_embedded_materials"
+            ]
+        );
+        let (root, _) = split_definition(MarkerMsg::ros1_definition());
+        let (fields, constants) = parse_msg(root);
+        assert_eq!(fields.len(), 15);
+        assert_eq!(constants.len(), 16);
+    }
+
+    const ROS2_BUILTINS: &[&str] = &[
+        "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
+        "uint32", "int64", "uint64", "string",
+    ];
 }

@@ -127,6 +127,14 @@ impl LogReader {
         }
     }
 
+    /// Bytes read so far and the file's length, for progress bars.
+    pub fn progress(&self) -> (u64, u64) {
+        match self {
+            LogReader::Mcap(r) => r.progress(),
+            LogReader::Bag { reader, .. } => reader.progress(),
+        }
+    }
+
     pub fn path(&self) -> &Path {
         match self {
             LogReader::Mcap(r) => r.path(),

@@ -583,6 +583,11 @@ impl<R: Read + Seek> BagReader<R> {
 
     /// Bytes passed over without being decoded: damaged regions skipped while resynchronising,
     /// and compressed chunks.
+    /// How far reading has got: the next top-level record's offset, and the file's length.
+    pub fn progress(&self) -> (u64, u64) {
+        (self.pos.min(self.len), self.len)
+    }
+
     pub fn skipped_bytes(&self) -> u64 {
         self.skipped
     }

@@ -84,9 +84,14 @@ pub struct PathPose {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MapObject {
     pub id: usize,
+    /// Centre of the footprint on the floor (world frame, metres).
     pub position_m: [f64; 2],
+    /// Outward normal of the face seen most (radians from world +x).
     pub yaw_rad: f64,
+    /// Width across the seen face (a round object: its diameter).
     pub width_m: f64,
+    /// Depth behind the face, when the hits outline the footprint (the robot drove past).
+    pub depth_m: Option<f64>,
     pub height_m: Option<f64>,
     pub height_ray_m: Option<f64>,
     /// Which of the two gives the object's height: the proportion factor where it applies.
@@ -95,3 +100,12 @@ pub struct MapObject {
     pub spread: ObjectSpread,
     pub rgb: [u8; 3],
 }
+
+pub mod footprint;
+pub mod frame;
+pub mod pairing;
+pub mod build;
+pub mod fuse;
+pub mod truth;
+pub mod write;
+pub mod output;

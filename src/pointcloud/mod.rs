@@ -58,6 +58,52 @@ pub struct PointCloud {
     pub label: Option<Vec<u8>>,
 }
 
+/// Options of the writers ([`pcd::encode_pcd_with`], [`ply::encode_ply_with`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WriteOptions<'a> {
+    /// The name [`PointCloud::label`] is written under: `label` by default; e.g. `source` for a
+    /// map whose label says where each point comes from. The readers take only `label` for
+    /// [`PointCloud::label`]; a field under another name is skipped, as unknown fields are.
+    ///
+    /// Must be a non-empty run of ASCII letters, digits and `_`, not starting with a digit,
+    /// and not the name of another written field (`x`, `rgb`, `red`, ...): the encoders panic
+    /// otherwise, as that is a programming error, not a property of the data.
+    pub label_name: &'a str,
+}
+
+impl Default for WriteOptions<'_> {
+    fn default() -> Self {
+        Self {
+            label_name: "label",
+        }
+    }
+}
+
+impl WriteOptions<'_> {
+    /// Panics unless `label_name` is a usable field name (see the field's docs).
+    fn check(&self) {
+        const TAKEN: &[&str] = &[
+            "x",
+            "y",
+            "z",
+            "intensity",
+            "time",
+            "ring",
+            "rgb",
+            "red",
+            "green",
+            "blue",
+            "_",
+        ];
+        let name = self.label_name;
+        let valid = !name.is_empty()
+            && !name.starts_with(|c: char| c.is_ascii_digit())
+            && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+            && !TAKEN.iter().any(|t| t.eq_ignore_ascii_case(name));
+        assert!(valid, "invalid label field name {name:?}");
+    }
+}
+
 /// One point with its optional fields, for [`PointCloud::push`] and [`PointCloud::get`].
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CloudPoint {
@@ -1341,5 +1387,40 @@ mod tests {
         assert_eq!(Value::U(1_500_000_000).as_seconds(), 1.5);
         assert!((Value::I(-1).as_seconds() + 1e-9).abs() < 1e-15);
         assert_eq!(Value::F(0.25).as_seconds(), 0.25);
+    }
+
+    #[test]
+    fn label_written_under_another_name() {
+        let mut cloud = PointCloud::from_points(vec![Point3::new(1.0, 2.0, 3.0)]);
+        cloud.label = Some(vec![7]);
+        let opts = WriteOptions {
+            label_name: "source",
+        };
+        let ply = ply::encode_ply_with(&cloud, PlyEncoding::BinaryLittleEndian, &opts).unwrap();
+        let text = String::from_utf8_lossy(&ply);
+        assert!(text.contains("property uchar source\n"), "{text}");
+        assert!(!text.contains("label"));
+        assert_eq!(*ply.last().unwrap(), 7);
+        let pcd = pcd::encode_pcd_with(&cloud, PcdEncoding::Ascii, &opts).unwrap();
+        let text = String::from_utf8_lossy(&pcd);
+        assert!(text.contains("FIELDS x y z source\n"), "{text}");
+        // The readers know only `label`: another name is skipped like any unknown field.
+        let back = ply::parse_ply(&ply, "t.ply").unwrap();
+        assert_eq!(back.points, cloud.points);
+        assert_eq!(back.label, None);
+        // The default is the plain writers' output.
+        assert_eq!(
+            ply::encode_ply_with(&cloud, PlyEncoding::Ascii, &WriteOptions::default()).unwrap(),
+            ply::encode_ply(&cloud, PlyEncoding::Ascii).unwrap()
+        );
+    }
+
+    #[test]
+    #[should_panic(expected = "invalid label field name")]
+    fn label_name_must_not_clash() {
+        let mut cloud = PointCloud::from_points(vec![Point3::new(1.0, 2.0, 3.0)]);
+        cloud.label = Some(vec![7]);
+        let opts = WriteOptions { label_name: "rgb" };
+        let _ = pcd::encode_pcd_with(&cloud, PcdEncoding::Binary, &opts);
     }
 }

@@ -54,7 +54,8 @@
 //! # Writing
 //!
 //! v0.7 with `x y z` (F 4) and, as present, `intensity` (F 4), `time` (F 8, seconds), `ring`
-//! (U 2), `rgb` (F 4, packed 0x00RRGGBB, alpha 0) and `label` (U 1); WIDTH = POINTS, HEIGHT 1,
+//! (U 2), `rgb` (F 4, packed 0x00RRGGBB, alpha 0) and `label` (U 1; or another name, see
+//! [`WriteOptions`]); WIDTH = POINTS, HEIGHT 1,
 //! identity VIEWPOINT. Coordinates are rounded to f32. In ASCII, `rgb` is written as the
 //! packed bits' unsigned integer and declared `TYPE U`, as PCL's own ASCII writer does, and
 //! NaN as `nan`.
@@ -62,8 +63,9 @@
 use std::path::Path;
 
 use super::{
-    AsciiField, CloudError, Column, Lines, LzfError, PointCloud, Scalar, decode_ascii,
-    decode_columns, map_fields, pack_rgb, read_file, write_file, write_float, write_float32,
+    AsciiField, CloudError, Column, Lines, LzfError, PointCloud, Scalar, WriteOptions,
+    decode_ascii, decode_columns, map_fields, pack_rgb, read_file, write_file, write_float,
+    write_float32,
 };
 
 /// How PCD data is stored after the header.
@@ -224,7 +226,17 @@ pub fn parse_pcd(bytes: &[u8], name: &str) -> Result<PointCloud, CloudError> {
 
 /// Writes `cloud` as a PCD file; see [`encode_pcd`].
 pub fn write_pcd(path: &Path, cloud: &PointCloud, encoding: PcdEncoding) -> Result<(), CloudError> {
-    let bytes = encode_pcd(cloud, encoding)?;
+    write_pcd_with(path, cloud, encoding, &WriteOptions::default())
+}
+
+/// Writes `cloud` as a PCD file with `options`; see [`encode_pcd_with`].
+pub fn write_pcd_with(
+    path: &Path,
+    cloud: &PointCloud,
+    encoding: PcdEncoding,
+    options: &WriteOptions<'_>,
+) -> Result<(), CloudError> {
+    let bytes = encode_pcd_with(cloud, encoding, options)?;
     write_file(path, &bytes)
 }
 
@@ -234,6 +246,19 @@ pub fn write_pcd(path: &Path, cloud: &PointCloud, encoding: PcdEncoding) -> Resu
 /// point ([`PointCloud::check`]) is refused, and `binary_compressed` stores its sizes as u32,
 /// so more than 4 GiB of point data is [`CloudError::TooLarge`].
 pub fn encode_pcd(cloud: &PointCloud, encoding: PcdEncoding) -> Result<Vec<u8>, CloudError> {
+    encode_pcd_with(cloud, encoding, &WriteOptions::default())
+}
+
+/// As [`encode_pcd`], with the label field named by `options`.
+///
+/// # Panics
+/// If `options.label_name` is not a usable name (see [`WriteOptions::label_name`]).
+pub fn encode_pcd_with(
+    cloud: &PointCloud,
+    encoding: PcdEncoding,
+    options: &WriteOptions<'_>,
+) -> Result<Vec<u8>, CloudError> {
+    options.check();
     cloud.check()?;
     let fields = OutField::present(cloud);
     let n = cloud.len();
@@ -247,7 +272,7 @@ pub fn encode_pcd(cloud: &PointCloud, encoding: PcdEncoding) -> Result<Vec<u8>, 
     };
     let header = format!(
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {}\nSIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n",
-        list(&|f| f.name().to_string()),
+        list(&|f| f.name(options.label_name).to_string()),
         list(&|f| f.size().to_string()),
         list(&|f| f.pcd_type(encoding).to_string()),
         list(&|_| "1".to_string()),
@@ -327,7 +352,7 @@ impl OutField {
         v
     }
 
-    fn name(self) -> &'static str {
+    fn name(self, label: &str) -> &str {
         match self {
             OutField::X => "x",
             OutField::Y => "y",
@@ -336,7 +361,7 @@ impl OutField {
             OutField::Time => "time",
             OutField::Ring => "ring",
             OutField::Rgb => "rgb",
-            OutField::Label => "label",
+            OutField::Label => label,
         }
     }
 

@@ -30,15 +30,16 @@
 //! # Writing
 //!
 //! `x y z` float (rounded to f32) and, as present, `intensity` float, `time` double
-//! (seconds), `ring` ushort, `red green blue` uchar, `label` uchar; one `vertex` element.
+//! (seconds), `ring` ushort, `red green blue` uchar, `label` uchar (or another name, see
+//! [`WriteOptions`]); one `vertex` element.
 //! PCL 1.13's `pcl_ply2pcd` was checked by hand to read all three encodings to identical
 //! values, and this reader reads `pcl_pcd2ply` output (which adds a `camera` element).
 
 use std::path::Path;
 
 use super::{
-    AsciiField, CloudError, Column, Lines, PointCloud, Scalar, decode_ascii, decode_columns,
-    map_fields, read_file, write_file, write_float, write_float32,
+    AsciiField, CloudError, Column, Lines, PointCloud, Scalar, WriteOptions, decode_ascii,
+    decode_columns, map_fields, read_file, write_file, write_float, write_float32,
 };
 
 /// How PLY data is stored after the header.
@@ -167,7 +168,17 @@ pub fn parse_ply(bytes: &[u8], name: &str) -> Result<PointCloud, CloudError> {
 
 /// Writes `cloud` as a PLY file; see [`encode_ply`].
 pub fn write_ply(path: &Path, cloud: &PointCloud, encoding: PlyEncoding) -> Result<(), CloudError> {
-    let bytes = encode_ply(cloud, encoding)?;
+    write_ply_with(path, cloud, encoding, &WriteOptions::default())
+}
+
+/// Writes `cloud` as a PLY file with `options`; see [`encode_ply_with`].
+pub fn write_ply_with(
+    path: &Path,
+    cloud: &PointCloud,
+    encoding: PlyEncoding,
+    options: &WriteOptions<'_>,
+) -> Result<(), CloudError> {
+    let bytes = encode_ply_with(cloud, encoding, options)?;
     write_file(path, &bytes)
 }
 
@@ -176,6 +187,19 @@ pub fn write_ply(path: &Path, cloud: &PointCloud, encoding: PlyEncoding) -> Resu
 /// Returns a `Result` because a cloud whose optional fields do not have one value per point
 /// ([`PointCloud::check`]) is refused rather than written inconsistent.
 pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>, CloudError> {
+    encode_ply_with(cloud, encoding, &WriteOptions::default())
+}
+
+/// As [`encode_ply`], with the label property named by `options`.
+///
+/// # Panics
+/// If `options.label_name` is not a usable name (see [`WriteOptions::label_name`]).
+pub fn encode_ply_with(
+    cloud: &PointCloud,
+    encoding: PlyEncoding,
+    options: &WriteOptions<'_>,
+) -> Result<Vec<u8>, CloudError> {
+    options.check();
     cloud.check()?;
     let mut props: Vec<(&str, &str)> = vec![("float", "x"), ("float", "y"), ("float", "z")];
     if cloud.intensity.is_some() {
@@ -191,7 +215,7 @@ pub fn encode_ply(cloud: &PointCloud, encoding: PlyEncoding) -> Result<Vec<u8>, 
         props.extend([("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]);
     }
     if cloud.label.is_some() {
-        props.push(("uchar", "label"));
+        props.push(("uchar", options.label_name));
     }
     let format = match encoding {
         PlyEncoding::Ascii => "ascii",

@@ -17,7 +17,7 @@ use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose3;
 use crate::log::convert::{
@@ -31,7 +31,7 @@ use crate::sim::lidar::{Spin, simulate_revolution};
 use crate::sim::{Material, Scene};
 
 /// Kinds of objects placed along the path (the paper's kinds).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ObjectKind {
     Cone,
@@ -41,7 +41,7 @@ pub enum ObjectKind {
 }
 
 /// One object with its true pose and size.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimObject {
     pub id: usize,
     pub kind: ObjectKind,
@@ -94,7 +94,8 @@ pub struct DriveReport {
     pub path_length_m: f64,
 }
 
-/// The true trajectory: forward at constant speed with a gentle weave, sampled finely and
+/// The true trajectory: forward at constant speed with a gentle weave (heading within about
+/// 15 degrees of +x, the path within about 0.2 m of the x axis), sampled finely and
 /// interpolated (the closed form of the position has no elementary integral).
 pub struct Trajectory {
     step_s: f64,
@@ -104,7 +105,7 @@ pub struct Trajectory {
 
 impl Trajectory {
     fn yaw_rate(t: f64) -> f64 {
-        0.12 * (std::f64::consts::TAU * t / 16.0).sin()
+        0.1 * (std::f64::consts::TAU * t / 16.0).cos()
     }
 
     pub fn new(seconds: f64, speed: f64, start: (f64, f64, f64)) -> Trajectory {
@@ -155,16 +156,23 @@ impl Trajectory {
     }
 }
 
-/// The drive's world: a long room with objects on both sides of the path.
-pub fn drive_scene(seed: u64, path_length_m: f64) -> (Scene, Vec<SimObject>) {
+/// Where the drive starts (world frame: x, y, yaw).
+pub const DRIVE_START: (f64, f64, f64) = (-2.5, 0.0, 0.0);
+
+/// The drive's world: a long room with objects on both sides of the path of `trajectory` over
+/// `seconds`, the first 2.6 m ahead of the start (where the camera sees it), then one every
+/// 1.0-1.3 m of path, each 0.8-1.4 m to the side, all before the last 0.8 m of the path so the
+/// robot drives past every one; at least three.
+pub fn drive_scene(seed: u64, trajectory: &Trajectory, seconds: f64) -> (Scene, Vec<SimObject>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_d21e);
-    let x1 = (path_length_m + 3.5).max(5.5);
-    let mut scene = Scene::bare_room(-3.5, x1, -3.0, 3.0);
+    let path_length_m = seconds * trajectory.speed;
+    // Cabinets are taller than the upper scan plane (both LiDARs hit them); cones, boxes and
+    // balls are lower (only the lower one does).
     let kinds = [
+        ObjectKind::Cabinet,
         ObjectKind::Cone,
         ObjectKind::Box,
         ObjectKind::Ball,
-        ObjectKind::Cabinet,
     ];
     let palette: [[u8; 3]; 6] = [
         [230, 120, 30],
@@ -174,15 +182,40 @@ pub fn drive_scene(seed: u64, path_length_m: f64) -> (Scene, Vec<SimObject>) {
         [220, 200, 40],
         [150, 80, 170],
     ];
-    let mut objects = Vec::new();
-    // One object every 1.2 m or so, alternating sides, starting 1 m ahead of the robot.
-    let mut x = -1.0;
+    // Along the path first, so that the room can be sized to hold it all.
+    let mut placements = Vec::new();
+    let mut along = 2.6;
     let mut side = if rng.random::<bool>() { 1.0 } else { -1.0 };
-    let mut id = 0;
-    while x < path_length_m - 1.5 + 0.5 || objects.len() < 3 {
+    while along < path_length_m - 0.8 || placements.len() < 3 {
+        let (px, py, heading) = trajectory.at(along / trajectory.speed);
+        let offset = side * rng.random_range(0.8..1.4);
+        let (x, y) = (px - heading.sin() * offset, py + heading.cos() * offset);
+        placements.push((x, y, heading));
+        side = -side;
+        along += rng.random_range(1.0..1.3);
+    }
+    let (mut lo, mut hi) = ([DRIVE_START.0, DRIVE_START.1], [DRIVE_START.0, DRIVE_START.1]);
+    let mut t = 0.0;
+    while t <= seconds {
+        let (x, y, _) = trajectory.at(t);
+        lo = [lo[0].min(x), lo[1].min(y)];
+        hi = [hi[0].max(x), hi[1].max(y)];
+        t += 0.5;
+    }
+    for &(x, y, _) in &placements {
+        lo = [lo[0].min(x), lo[1].min(y)];
+        hi = [hi[0].max(x), hi[1].max(y)];
+    }
+    let mut scene = Scene::bare_room(
+        lo[0] - 1.0,
+        (hi[0] + 3.5).max(5.5),
+        (lo[1] - 1.6).min(-3.0),
+        (hi[1] + 1.6).max(3.0),
+    );
+    let mut objects = Vec::new();
+    for (id, &(x, y, heading)) in placements.iter().enumerate() {
         let kind = kinds[id % kinds.len()];
-        let y = side * rng.random_range(0.8..1.4);
-        let yaw = rng.random_range(-0.5..0.5);
+        let yaw = heading + rng.random_range(-0.5..0.5);
         let rgb = palette[rng.random_range(0..palette.len())];
         let m = scene.add_material(Material::from_rgb8(rgb, 0.75));
         let c = Point3::new(x, y, 0.0);
@@ -222,9 +255,6 @@ pub fn drive_scene(seed: u64, path_length_m: f64) -> (Scene, Vec<SimObject>) {
             height_m: h,
             rgb,
         });
-        id += 1;
-        side = -side;
-        x += rng.random_range(1.0..1.4);
     }
     (scene, objects)
 }
@@ -236,9 +266,9 @@ pub fn simulate_drive(
     out: &Path,
 ) -> Result<DriveReport, LogError> {
     let path_length = config.seconds * config.speed_mps;
-    let (scene, objects) = drive_scene(config.seed, path_length);
-    let start = (-2.5, 0.0, 0.0);
+    let start = DRIVE_START;
     let trajectory = Trajectory::new(config.seconds + 1.0, config.speed_mps, start);
+    let (scene, objects) = drive_scene(config.seed, &trajectory, config.seconds);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let t0 = config.start_time_s;
     let mut log = LogWriter::create(out)?;
