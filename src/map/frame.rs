@@ -867,6 +867,123 @@ pub fn process_frame(
 mod tests {
     use super::*;
 
+    /// The default rig, exactly calibrated, looking at a flat face 0.4 m wide and `height` tall
+    /// standing 2 m ahead of the base, square to it, with a wall 4 m ahead behind it.
+    fn face_scene(height: f64) -> (MapRig, Vec<DetectedObject>, Vec<Option<PlacedScan>>) {
+        let rig = crate::sim::drive::exactly_calibrated_rig(&crate::rig::default_rig());
+        let map_rig = MapRig::from_rig(&rig, "default").unwrap();
+        let cam = rig.cameras[0].model().unwrap();
+        let camera_from_base = rig.cameras[0].base_from_camera().inverse();
+        // The face's outline, densely sampled, in raw pixels.
+        let mut outline = Vec::new();
+        let corners = [(-0.2, 0.0), (0.2, 0.0), (0.2, height), (-0.2, height)];
+        for k in 0..4 {
+            let (a, b) = (corners[k], corners[(k + 1) % 4]);
+            for i in 0..100 {
+                let w = i as f64 / 100.0;
+                let p = Point3::new(2.0, a.0 + w * (b.0 - a.0), a.1 + w * (b.1 - a.1));
+                let uv = cam.project(&(camera_from_base * p)).unwrap();
+                outline.push([uv.x as f32, uv.y as f32]);
+            }
+        }
+        let contour = DetectedObject {
+            polygon: outline,
+            area_px: 0.0,
+            bbox: [0.0; 4],
+            closed: true,
+        };
+        // Each LiDAR: rays every 0.01 rad hitting the face (within its width) or the wall.
+        let scans = map_rig
+            .lidars
+            .iter()
+            .map(|l| {
+                let base_from_lidar = l.base_from_lidar;
+                let lidar_from_base = base_from_lidar.inverse();
+                let mut points = Vec::new();
+                for ray in 0..300 {
+                    let a = -1.5 + 0.01 * ray as f64;
+                    let o = base_from_lidar * Point3::origin();
+                    let dir = base_from_lidar.rotation * Vector3::new(a.cos(), a.sin(), 0.0);
+                    let to_face = (2.0 - o.x) / dir.x;
+                    let at_face = o + dir * to_face;
+                    let on_face = at_face.y.abs() <= 0.2 && l.height_m < height;
+                    let hit = if on_face { at_face } else { o + dir * ((4.0 - o.x) / dir.x) };
+                    let q = lidar_from_base * hit;
+                    let p = Point2::new(q.x, q.y);
+                    points.push(PlacedPoint {
+                        ray,
+                        p,
+                        pixel: l.project(&p),
+                        segment: 0,
+                    });
+                }
+                let segments = segment(&mut points, 300);
+                Some(PlacedScan {
+                    points,
+                    segments,
+                    rays: 300,
+                    rays_without_pose: 0,
+                })
+            })
+            .collect();
+        (map_rig, vec![contour], scans)
+    }
+
+    #[test]
+    fn heights_both_ways_and_virtual_points_of_a_flat_face() {
+        for height in [0.8, 0.3] {
+            let (rig, contours, scans) = face_scene(height);
+            let image = RgbImage::from_pixel(rig.width, rig.height, image::Rgb([90, 90, 90]));
+            let r = process_frame(
+                &rig,
+                &FrameConfig::default(),
+                0,
+                0.0,
+                &image,
+                &contours,
+                None,
+                &scans,
+                &Pose3::identity(),
+                0.003,
+            );
+            assert_eq!(r.objects.len(), 1, "one object, the wall is not one");
+            let o = &r.objects[0];
+            // Hand computed: the face is square to a level camera, so rows are linear in
+            // height along each column and the proportion factor extrapolates exactly; the
+            // only error is where the outline's top row falls between pixels.
+            match height {
+                0.8 => {
+                    let pf = o.observation.height_m.expect("both LiDARs hit a 0.8 m face");
+                    assert!((pf - 0.8).abs() < 0.01, "proportion factor {pf}");
+                    assert_eq!(o.observation.lidar_hits.len(), 2);
+                }
+                _ => assert!(
+                    o.observation.height_m.is_none(),
+                    "below the upper plane, one LiDAR only: no proportion factor"
+                ),
+            }
+            let ray = o.observation.height_ray_m.expect("the rig has extrinsics");
+            assert!((ray - height).abs() < 0.005, "ray height {ray} for {height}");
+            // The footprint: a face 2 m ahead, 0.4 m wide, facing the robot.
+            let [x, y] = o.observation.position_m;
+            assert!((x - 2.0).abs() < 1e-6 && y.abs() < 0.01, "{x} {y}");
+            assert!(
+                (o.observation.width_m - 0.4).abs() < 0.03,
+                "width {} ({:?})",
+                o.observation.width_m,
+                o.footprint
+            );
+            // Virtual points lie on the face.
+            assert!(o.virtual_points.len() > 100);
+            for p in &o.virtual_points {
+                assert!((p.xyz[0] - 2.0).abs() < 1e-6, "{:?}", p.xyz);
+                assert!(p.xyz[1].abs() <= 0.21 && p.xyz[2] >= 0.0 && p.xyz[2] <= height + 0.02);
+            }
+            let top = o.virtual_points.iter().map(|p| p.xyz[2]).fold(0.0, f64::max);
+            assert!(top > height - 0.02, "the points fill the face up to {top}");
+        }
+    }
+
     #[test]
     fn ray_height_meets_the_vertical_line() {
         // A camera 0.15 m above the scan plane looking along x; a ray rising 0.1 per metre

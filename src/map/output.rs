@@ -1584,15 +1584,11 @@ mod tests {
                         let h = chosen_height(o).unwrap_or(FLAT_HEIGHT_M);
                         assert_eq!(cube.scale, [o.width_m, o.width_m, h]);
                         assert!((cube.pose.position[2] - h / 2.0).abs() < 1e-12);
-                        // The cube's front face is at the object's position.
+                        // The cube stands centred over the object's position.
                         let q = cube.pose.orientation;
                         let yaw = 2.0 * q[2].atan2(q[3]);
-                        let front = [
-                            cube.pose.position[0] + yaw.cos() * cube.scale[0] / 2.0,
-                            cube.pose.position[1] + yaw.sin() * cube.scale[0] / 2.0,
-                        ];
-                        assert!((front[0] - o.position_m[0]).abs() < 1e-9);
-                        assert!((front[1] - o.position_m[1]).abs() < 1e-9);
+                        assert!((cube.pose.position[0] - o.position_m[0]).abs() < 1e-9);
+                        assert!((cube.pose.position[1] - o.position_m[1]).abs() < 1e-9);
                         assert!((yaw - o.yaw_rad).sin().abs() < 1e-9);
                         let c = cube.color;
                         assert_eq!([c.r, c.g, c.b], o.rgb.map(|v| f32::from(v) / 255.0));

@@ -500,7 +500,10 @@ mod tests {
                 2 => p.push_scan(1, scan(t), &mut out),
                 _ => p.push_image(t, ImagePayload::Compressed(vec![]), &mut out),
             }
-            assert!(p.held() < 80, "buffers stay bounded: {}", p.held());
+            // Bounded by the stall bound plus a second of every stream (50 + 2 x 5.5 + 2 Hz),
+            // however long the stream runs.
+            let bound = (p.config.stall_s + 1.5) * 63.0;
+            assert!((p.held() as f64) < bound, "buffers stay bounded: {}", p.held());
         }
         p.finish_into(&mut out);
         assert_eq!(p.counts.images, 8);
@@ -522,10 +525,10 @@ mod tests {
         for k in 0..100 {
             p.push_odometry(odo(k as f64 * 0.02), &mut out);
         }
-        p.push_odometry(odo(0.5), &mut out); // late, put back in order
+        p.push_odometry(odo(1.7), &mut out); // late, put back in order
         assert_eq!(p.counts.out_of_order, 1);
-        p.push_image(1.0, ImagePayload::Compressed(vec![]), &mut out);
-        p.push_odometry(odo(0.1), &mut out); // 1.9 s back: a jump
+        p.push_image(1.9, ImagePayload::Compressed(vec![]), &mut out);
+        p.push_odometry(odo(0.1), &mut out); // 1.88 s back: a jump
         assert_eq!(p.counts.clock_jumps, 1);
         // The pending image was paired (no scan: skipped and counted) before the reset.
         assert_eq!(p.counts.frames_without_scans, 1);

@@ -156,6 +156,41 @@ impl Trajectory {
     }
 }
 
+/// The rig as a perfect V-board calibration would leave it: every LiDAR's homography and 6-DoF
+/// extrinsic to the first camera computed from the rig's own poses (which are the truth when
+/// the rig drives the simulator). For tests that isolate the map from calibration errors.
+pub fn exactly_calibrated_rig(rig: &Rig) -> Rig {
+    let mut out = rig.clone();
+    let Some(cam) = rig.cameras.first() else {
+        return out;
+    };
+    let Some(model) = cam.model() else {
+        return out;
+    };
+    let camera_from_base = cam.base_from_camera().inverse();
+    for l in &mut out.lidars {
+        let camera_from_lidar = camera_from_base * l.base_from_lidar();
+        let r = camera_from_lidar.rotation.to_rotation_matrix();
+        let t = camera_from_lidar.translation.vector;
+        let m = nalgebra::Matrix3::from_columns(&[
+            r.matrix().column(0).into_owned(),
+            r.matrix().column(1).into_owned(),
+            t,
+        ]);
+        let h = model.k_matrix() * m;
+        let h = h / h[(2, 2)];
+        l.calibration = Some(crate::rig::LidarCalibration {
+            camera: cam.name.clone(),
+            homography: crate::calib::homography::to_row_major(&h),
+            homography_pixels: "ideal".into(),
+            camera_from_lidar: Some(crate::geometry::PoseRecord::from(&camera_from_lidar)),
+            poses_used: 0,
+            heldout_rms_px: 0.0,
+        });
+    }
+    out
+}
+
 /// Where the drive starts (world frame: x, y, yaw).
 pub const DRIVE_START: (f64, f64, f64) = (-2.5, 0.0, 0.0);
 
