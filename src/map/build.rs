@@ -131,11 +131,15 @@ pub struct Progress {
     pub frames: u64,
 }
 
+/// Given contours of a frame: the outlines and, optionally, the detector's thinned outline
+/// pixels (see [`crate::contour::detect::Detection`]).
+pub type GivenContours = (Vec<DetectedObject>, Option<image::GrayImage>);
+
 /// Where the contours come from: the CNN, or (for benchmarks and tests of the rest) a given
-/// function of the image.
+/// function of the frame index and image.
 pub enum ContourSource<'a> {
     Cnn(&'a ContourDetector),
-    Given(&'a dyn Fn(usize, &image::RgbImage) -> Vec<DetectedObject>),
+    Given(&'a dyn Fn(usize, &image::RgbImage) -> GivenContours),
 }
 
 struct Topics {
@@ -485,7 +489,7 @@ impl State {
                     return;
                 }
             },
-            ContourSource::Given(f) => (f(frame.index, &image), None),
+            ContourSource::Given(f) => f(frame.index, &image),
         };
         let edge_map = edge_image.as_ref().map(|e| EdgeMap {
             edges: e,
