@@ -10,3 +10,4 @@ mod detection;
 mod devices;
 mod end_to_end;
 mod logs;
+mod map;

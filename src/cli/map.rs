@@ -61,7 +61,9 @@ pub fn map_log(
     show_progress: bool,
 ) -> Result<MapResult> {
     let rig = Rig::load(rig_path)?;
-    let model = model.map(Path::to_path_buf).unwrap_or_else(default_model_path);
+    let model = model
+        .map(Path::to_path_buf)
+        .unwrap_or_else(default_model_path);
     let detector = ContourDetector::load(&model)?;
     let bar = if show_progress && std::io::stderr().is_terminal() {
         let b = ProgressBar::new(0);
@@ -220,11 +222,20 @@ pub fn run(args: MapArgs) -> Result<()> {
         args.voxel.is_finite() && args.voxel > 0.0,
         "--voxel must be a positive number of metres"
     );
-    let result = map_log(&args.rig, &args.log, args.model.as_deref(), &config, !args.json)?;
+    let result = map_log(
+        &args.rig,
+        &args.log,
+        args.model.as_deref(),
+        &config,
+        !args.json,
+    )?;
     let files = write_map_outputs(&args.out, &result)
         .with_context(|| format!("writing the map into {}", args.out.display()))?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report_json(&result, &files))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report_json(&result, &files))?
+        );
     } else {
         let r = &result.report;
         println!(

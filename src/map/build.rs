@@ -17,7 +17,9 @@ use crate::log::reader::{LogReader, decode, decode_scan};
 use crate::map::footprint::{FootprintGrid, fit_outline};
 use crate::map::frame::{EdgeMap, FrameConfig, MapRig, place_scan, process_frame};
 use crate::map::fuse::{ObjectTracker, TrackerConfig, VoxelGrid};
-use crate::map::pairing::{ImagePayload, OdomSample, Pairer, PairingConfig, PairingCounts, PairedFrame};
+use crate::map::pairing::{
+    ImagePayload, OdomSample, PairedFrame, Pairer, PairingConfig, PairingCounts,
+};
 use crate::map::truth::{DriveTruth, TruthEvaluation, TruthFrame, evaluate};
 use crate::map::{MapObject, MapPoint, PathPose, PointSource};
 use crate::rig::Rig;
@@ -167,7 +169,11 @@ pub fn build_map(
     })?;
     let mut reader = LogReader::open(log_path)?;
     let topics = Topics {
-        scans: map_rig.lidars.iter().map(|l| format!("/{}/scan", l.name)).collect(),
+        scans: map_rig
+            .lidars
+            .iter()
+            .map(|l| format!("/{}/scan", l.name))
+            .collect(),
         compressed: format!("/{}/image_raw/compressed", map_rig.camera_name),
         raw: format!("/{}/image_raw", map_rig.camera_name),
     };
@@ -211,7 +217,10 @@ pub fn build_map(
         e.1 += 1;
         state.route(&msg, &topics, config, &mut frames_out);
         for frame in frames_out.drain(..) {
-            if config.max_frames.is_some_and(|m| state.pairer.counts.frames as usize > m) {
+            if config
+                .max_frames
+                .is_some_and(|m| state.pairer.counts.frames as usize > m)
+            {
                 continue;
             }
             state.map_frame(&map_rig, config, contours, &noise, frame);
@@ -257,12 +266,7 @@ pub fn build_map(
         })
         .collect();
     let has = |t: &str| state.seen.contains_key(t);
-    let mut missing: Vec<String> = topics
-        .scans
-        .iter()
-        .filter(|t| !has(t))
-        .cloned()
-        .collect();
+    let mut missing: Vec<String> = topics.scans.iter().filter(|t| !has(t)).cloned().collect();
     if !has(&topics.compressed) && !has(&topics.raw) {
         missing.push(format!("{} (or {})", topics.compressed, topics.raw));
     }
@@ -321,8 +325,14 @@ pub fn build_map(
         images_undecodable: state.images_undecodable,
         messages_undecodable: state.messages_undecodable,
         pairing: counts,
-        lidar_points: points.iter().filter(|p| p.source == PointSource::Lidar).count(),
-        virtual_points: points.iter().filter(|p| p.source == PointSource::Virtual).count(),
+        lidar_points: points
+            .iter()
+            .filter(|p| p.source == PointSource::Lidar)
+            .count(),
+        virtual_points: points
+            .iter()
+            .filter(|p| p.source == PointSource::Virtual)
+            .count(),
         objects,
         contours: state.contours,
         contours_unplaced: state.contours_unplaced,
@@ -350,7 +360,9 @@ fn refine_outlines(objects: &mut [MapObject], footprints: &FootprintGrid) {
         let Some(outline) = fit_outline(&pts) else {
             continue;
         };
-        if outline.points < 10 || (outline.centre - Point2::new(o.position_m[0], o.position_m[1])).norm() > radius {
+        if outline.points < 10
+            || (outline.centre - Point2::new(o.position_m[0], o.position_m[1])).norm() > radius
+        {
             continue;
         }
         o.position_m = [outline.centre.x, outline.centre.y];
@@ -389,7 +401,13 @@ struct State {
 }
 
 impl State {
-    fn route(&mut self, msg: &LogMessage, topics: &Topics, config: &MapConfig, out: &mut Vec<PairedFrame>) {
+    fn route(
+        &mut self,
+        msg: &LogMessage,
+        topics: &Topics,
+        config: &MapConfig,
+        out: &mut Vec<PairedFrame>,
+    ) {
         if let Some(l) = topics.scans.iter().position(|t| *t == msg.topic) {
             match decode_scan(msg) {
                 Some(Ok(scan)) => self.pairer.push_scan(l, scan, out),
@@ -424,8 +442,10 @@ impl State {
                 Ok(m) => {
                     self.odom_from_topic = true;
                     let pose = crate::log::convert::pose_from_msg(&m.pose.pose);
-                    self.pairer
-                        .push_odometry(OdomSample::from_pose(m.header.stamp.to_secs_f64(), &pose), out);
+                    self.pairer.push_odometry(
+                        OdomSample::from_pose(m.header.stamp.to_secs_f64(), &pose),
+                        out,
+                    );
                 }
                 Err(_) => self.messages_undecodable += 1,
             }
@@ -509,7 +529,10 @@ impl State {
             .scans
             .iter()
             .zip(&rig.lidars)
-            .map(|(s, l)| s.as_ref().map(|s| place_scan(s, l, &pose_at, frame.stamp_s)))
+            .map(|(s, l)| {
+                s.as_ref()
+                    .map(|s| place_scan(s, l, &pose_at, frame.stamp_s))
+            })
             .collect();
         let noise_m = noise.first().copied().unwrap_or(0.005);
         let result = process_frame(
@@ -536,9 +559,13 @@ impl State {
                             .collect()
                     })
                     .collect();
-                let polys: Vec<Vec<[f32; 2]>> = detected.iter().map(|d| d.polygon.clone()).collect();
-                let objects: Vec<(usize, String)> =
-                    result.objects.iter().map(|o| (o.contour, String::new())).collect();
+                let polys: Vec<Vec<[f32; 2]>> =
+                    detected.iter().map(|d| d.polygon.clone()).collect();
+                let objects: Vec<(usize, String)> = result
+                    .objects
+                    .iter()
+                    .map(|o| (o.contour, String::new()))
+                    .collect();
                 let img = crate::overlay::draw_map_frame(
                     &image,
                     &polys,
@@ -555,7 +582,11 @@ impl State {
         for p in &result.lidar_points {
             self.voxels.insert(p);
         }
-        let observations: Vec<_> = result.objects.iter().map(|o| o.observation.clone()).collect();
+        let observations: Vec<_> = result
+            .objects
+            .iter()
+            .map(|o| o.observation.clone())
+            .collect();
         self.tracker.observe_frame(&observations);
         for o in &result.objects {
             self.virtual_points += o.virtual_points.len();

@@ -75,7 +75,12 @@ pub fn fit_line(pts: &[Point2<f64>]) -> (Point2<f64>, Vector2<f64>, f64) {
     let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
     let dir = Vector2::new(angle.cos(), angle.sin());
     let normal = Vector2::new(-dir.y, dir.x);
-    let rms = (pts.iter().map(|p| (p.coords - c).dot(&normal).powi(2)).sum::<f64>() / n).sqrt();
+    let rms = (pts
+        .iter()
+        .map(|p| (p.coords - c).dot(&normal).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
     (Point2::from(c), dir, rms)
 }
 
@@ -160,10 +165,21 @@ pub fn fit_footprint(pts: &[Point2<f64>], viewer: &Point2<f64>, noise_m: f64) ->
     };
     let floor = noise_m.max(1e-3);
     // Round: a circle fits much better than a line, bulging towards the viewer.
+    // Round: a circle fits much better than a line, within the noise, bulging towards the
+    // viewer, over an arc of 60 degrees at least; a few points on two faces of a box fit a
+    // circle too, so it takes eight points to say round.
     let round = fit_circle(pts).filter(|&(centre, r, rms)| {
-        r > 0.02
-            && r < 1.0
+        let arc = {
+            let a = pts[0] - centre;
+            let b = pts[pts.len() - 1] - centre;
+            (a.x * b.y - a.y * b.x).atan2(a.dot(&b)).abs()
+        };
+        pts.len() >= 8
+            && r > 0.02
+            && r < 0.5
             && rms < 0.6 * line_rms
+            && rms < 2.5 * floor
+            && arc > 60f64.to_radians()
             && (centre - viewer).norm() > (c - viewer).norm()
             && line_rms > 1.5 * floor
     });
@@ -217,7 +233,7 @@ pub fn fit_footprint(pts: &[Point2<f64>], viewer: &Point2<f64>, noise_m: f64) ->
         })
         .flatten();
     match (round, corner) {
-        (Some((centre, radius, rms)), Some((_, crms))) if rms <= crms => {
+        (Some((centre, radius, rms)), Some((_, crms))) if rms <= 0.7 * crms => {
             Some(Footprint::Round { centre, radius })
         }
         (_, Some((c, _))) => Some(c),
@@ -225,8 +241,6 @@ pub fn fit_footprint(pts: &[Point2<f64>], viewer: &Point2<f64>, noise_m: f64) ->
         (None, None) => Some(face),
     }
 }
-
-
 
 /// The footprint of an object from the hits of all the frames that saw it, world frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -509,7 +523,10 @@ mod tests {
         }
         let near = g.cluster_near([1.02, 0.0], 0.5, 0.04);
         assert!(!near.is_empty());
-        assert!(near.iter().all(|p| (p - Point2::new(1.0, 0.0)).norm() < 0.11));
+        assert!(
+            near.iter()
+                .all(|p| (p - Point2::new(1.0, 0.0)).norm() < 0.11)
+        );
     }
 
     #[test]
@@ -539,7 +556,9 @@ mod tests {
         );
         let c = Point2::new(cx, cy);
         let corner = c - ex * 0.15 - ey * 0.2;
-        let mut pts: Vec<_> = (0..10).map(|i| corner + ey * (0.4 * (9 - i) as f64 / 9.0)).collect();
+        let mut pts: Vec<_> = (0..10)
+            .map(|i| corner + ey * (0.4 * (9 - i) as f64 / 9.0))
+            .collect();
         pts.extend((1..8).map(|i| corner + ex * (0.3 * i as f64 / 7.0)));
         match fit_footprint(&pts, &viewer, 0.003).unwrap() {
             Footprint::Corner { centre, sides, .. } => {
@@ -565,5 +584,4 @@ mod tests {
             other => panic!("{other:?}"),
         }
     }
-
 }

@@ -139,8 +139,7 @@ impl MapRig {
                 ));
             }
             let homography = Matrix3::from_row_slice(&cal.homography);
-            if !homography.iter().all(|v| v.is_finite()) || homography.determinant().abs() < 1e-12
-            {
+            if !homography.iter().all(|v| v.is_finite()) || homography.determinant().abs() < 1e-12 {
                 return Err(invalid("the homography is singular or not finite".into()));
             }
             let camera_from_lidar = match &cal.camera_from_lidar {
@@ -298,7 +297,8 @@ pub fn place_scan(
         let pose = match cached {
             Some((k, p)) if k == key => Some(p),
             _ => {
-                let p = world_from_base(t).map(|w| lidar_at_image_from_world * w * lidar.base_from_lidar);
+                let p = world_from_base(t)
+                    .map(|w| lidar_at_image_from_world * w * lidar.base_from_lidar);
                 if let Some(p) = p {
                     cached = Some((key, p));
                 }
@@ -434,7 +434,12 @@ impl HitColumns {
 
 /// Height above the floor where the ray `(o, d)` (LiDAR frame, z up) passes closest to the
 /// vertical line through `p`.
-fn ray_height_at(o: &Point3<f64>, d: &Vector3<f64>, p: &Point2<f64>, lidar_height: f64) -> Option<f64> {
+fn ray_height_at(
+    o: &Point3<f64>,
+    d: &Vector3<f64>,
+    p: &Point2<f64>,
+    lidar_height: f64,
+) -> Option<f64> {
     let dh = Vector2::new(d.x, d.y);
     let n2 = dh.norm_squared();
     if n2 < 1e-12 {
@@ -444,25 +449,19 @@ fn ray_height_at(o: &Point3<f64>, d: &Vector3<f64>, p: &Point2<f64>, lidar_heigh
     (s > 0.0).then(|| lidar_height + o.z + s * d.z)
 }
 
-/// An object's height from its per-column heights `(u, h)`: for a round object whose axis
-/// projects to column `axis.0`, the robust maximum within `axis.1` columns of it; otherwise
-/// the median column.
-fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>) -> Option<f64> {
-    match axis {
-        Some((u, half)) => {
-            let near: Vec<f64> = heights
-                .iter()
-                .filter(|(c, _)| (c - u).abs() <= half)
-                .map(|(_, h)| *h)
-                .collect();
-            robust_max(&near)
-        }
-        None => {
-            let mut h: Vec<f64> = heights.iter().map(|(_, h)| *h).collect();
-            h.sort_by(f64::total_cmp);
-            h.get(h.len() / 2).copied()
-        }
-    }
+/// An object's height from its per-column heights `(u, h)`: the robust maximum (see
+/// [`robust_max`]), for a round object whose axis projects to column `axis.0` within `axis.1`
+/// columns of it. Neighbouring columns within one edge-map pixel (`step` columns) share their
+/// outline, so one column per edge-map pixel is taken: a gap of one pixel in the outline, where
+/// the scan up the column went on to whatever stands behind, is then one stray column.
+fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> Option<f64> {
+    let near: Vec<f64> = heights
+        .iter()
+        .filter(|(c, _)| axis.is_none_or(|(u, half)| (c - u).abs() <= half))
+        .map(|(_, h)| *h)
+        .step_by(step.max(1))
+        .collect();
+    robust_max(&near)
 }
 
 /// Robust top of a per-column height profile: the largest value of its 3-column running
@@ -509,9 +508,17 @@ impl EdgeMap<'_> {
 /// ends in that column: the first outline pixels above and below the hit (leaving a few
 /// pixels either side of it free). Without an edge map, or where no outline is found above,
 /// the contour's box top `box_top` stands in; below, the image's bottom.
-fn vertical_extent(rig: &MapRig, edges: Option<&EdgeMap>, u: f64, v_hit: f64, box_top: f64) -> (f64, f64) {
+fn vertical_extent(
+    rig: &MapRig,
+    edges: Option<&EdgeMap>,
+    u: f64,
+    v_hit: f64,
+    box_top: f64,
+) -> (f64, f64) {
     let bottom_limit = rig.height as f64 - 1.0;
-    let Some(e) = edges else { return (box_top, bottom_limit) };
+    let Some(e) = edges else {
+        return (box_top, bottom_limit);
+    };
     let step = 0.5 * e.scale.1.min(e.scale.0).max(1.0);
     let raw_y = |v: f64| rig.raw_from_geometry(&Point2::new(u, v)).y;
     let mut top = None;
@@ -600,8 +607,7 @@ pub fn process_frame(
     let colour_at = |px: &Point2<f64>| -> Option<[u8; 3]> {
         let raw = rig.raw_from_geometry(px);
         let (x, y) = (raw.x.round(), raw.y.round());
-        (x >= 0.0 && y >= 0.0 && x < w && y < h)
-            .then(|| image.get_pixel(x as u32, y as u32).0)
+        (x >= 0.0 && y >= 0.0 && x < w && y < h).then(|| image.get_pixel(x as u32, y as u32).0)
     };
     let mut result = FrameResult::default();
     for ((scan, wl), l) in scans.iter().zip(&world_from_lidar).zip(&rig.lidars) {
@@ -649,7 +655,12 @@ pub fn process_frame(
                 .iter()
                 .filter_map(|p| rig.geometry_from_raw(&Point2::new(p[0] as f64, p[1] as f64)))
                 .fold(
-                    [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY],
+                    [
+                        f64::INFINITY,
+                        f64::INFINITY,
+                        f64::NEG_INFINITY,
+                        f64::NEG_INFINITY,
+                    ],
                     |b, p| [b[0].min(p.x), b[1].min(p.y), b[2].max(p.x), b[3].max(p.y)],
                 )
         })
@@ -669,7 +680,12 @@ pub fn process_frame(
         let best = boxes
             .iter()
             .enumerate()
-            .map(|(ci, b)| (ci, pts_in_view.iter().filter(|(_, px)| in_box(b, px)).count()))
+            .map(|(ci, b)| {
+                (
+                    ci,
+                    pts_in_view.iter().filter(|(_, px)| in_box(b, px)).count(),
+                )
+            })
             .max_by_key(|&(_, n)| n);
         let Some((ci, n_in)) = best else { continue };
         if n_in < config.min_hits
@@ -695,9 +711,11 @@ pub fn process_frame(
                 continue;
             };
             let low_cols = HitColumns::new(&inside);
+            // The columns between the outermost hits: beyond them a column may miss the
+            // object and climb to whatever stands behind it.
             let (u_lo, u_hi) = (
-                low_cols.rows.first().map_or(0.0, |r| r.0) - low_cols.gap,
-                low_cols.rows.last().map_or(0.0, |r| r.0) + low_cols.gap,
+                low_cols.rows.first().map_or(0.0, |r| r.0),
+                low_cols.rows.last().map_or(0.0, |r| r.0),
             );
             let low_world: Vec<Point3<f64>> = low_pts
                 .iter()
@@ -756,6 +774,16 @@ pub fn process_frame(
             let mut cut_at_top = false;
             let mut tops = Vec::new();
             let box_top = boxes[ci][1];
+            // An outline that reaches the image's top edge: the object may rise out of view,
+            // and whatever edge lies below the border is not its top.
+            let box_raw_top = contours[ci]
+                .polygon
+                .iter()
+                .map(|p| p[1] as f64)
+                .fold(f64::INFINITY, f64::min);
+            if box_raw_top < config.top_margin_px {
+                cut_at_top = true;
+            }
             for u in u_lo.ceil() as i32..=u_hi.floor() as i32 {
                 let uf = u as f64;
                 let (Some(v1), Some(pos)) = (low_cols.row(uf), low_cols.position(uf)) else {
@@ -764,6 +792,10 @@ pub fn process_frame(
                 let (top, bottom) = vertical_extent(rig, edges, uf, v1, box_top);
                 if rig.raw_from_geometry(&Point2::new(uf, top)).y < config.top_margin_px {
                     cut_at_top = true;
+                }
+                if top < box_top - config.inside_tolerance_px {
+                    // Climbed out of the contour: a gap in the outline.
+                    continue;
                 }
                 tops.push((uf, top, bottom, v1, pos));
                 if let Some((hl, hc)) = &high {
@@ -794,9 +826,10 @@ pub fn process_frame(
                 let axis_u = round_axis
                     .and_then(|c| rig.lidars[low].project(&c))
                     .map(|px| (px.x, (0.25 * (u_hi - u_lo)).max(3.0)));
+                let step = edges.map_or(1, |e| e.scale.0.round().max(1.0) as usize);
                 (
-                    object_top(&pf_heights, axis_u),
-                    object_top(&ray_heights, axis_u),
+                    object_top(&pf_heights, axis_u, step),
+                    object_top(&ray_heights, axis_u, step),
                 )
             };
             // The proportion factor of the object: median over the columns both LiDARs hit.
@@ -809,7 +842,9 @@ pub fn process_frame(
             let mut virtual_points = Vec::new();
             let mut rgb_sum = [0u64; 3];
             // Nothing above the object's top (columns where the outline had a gap).
-            let z_max = height_ray_m.or(height_m).map_or(f64::INFINITY, |h| h + 0.02);
+            let z_max = height_ray_m
+                .or(height_m)
+                .map_or(f64::INFINITY, |h| h + 0.02);
             let step = config.virtual_step_px.max(1);
             for &(uf, top, bottom, v1, pos) in tops.iter().step_by(step) {
                 let mut v = top;
@@ -907,7 +942,11 @@ mod tests {
                     let to_face = (2.0 - o.x) / dir.x;
                     let at_face = o + dir * to_face;
                     let on_face = at_face.y.abs() <= 0.2 && l.height_m < height;
-                    let hit = if on_face { at_face } else { o + dir * ((4.0 - o.x) / dir.x) };
+                    let hit = if on_face {
+                        at_face
+                    } else {
+                        o + dir * ((4.0 - o.x) / dir.x)
+                    };
                     let q = lidar_from_base * hit;
                     let p = Point2::new(q.x, q.y);
                     points.push(PlacedPoint {
@@ -953,7 +992,10 @@ mod tests {
             // only error is where the outline's top row falls between pixels.
             match height {
                 0.8 => {
-                    let pf = o.observation.height_m.expect("both LiDARs hit a 0.8 m face");
+                    let pf = o
+                        .observation
+                        .height_m
+                        .expect("both LiDARs hit a 0.8 m face");
                     assert!((pf - 0.8).abs() < 0.01, "proportion factor {pf}");
                     assert_eq!(o.observation.lidar_hits.len(), 2);
                 }
@@ -963,7 +1005,10 @@ mod tests {
                 ),
             }
             let ray = o.observation.height_ray_m.expect("the rig has extrinsics");
-            assert!((ray - height).abs() < 0.005, "ray height {ray} for {height}");
+            assert!(
+                (ray - height).abs() < 0.005,
+                "ray height {ray} for {height}"
+            );
             // The footprint: a face 2 m ahead, 0.4 m wide, facing the robot.
             let [x, y] = o.observation.position_m;
             assert!((x - 2.0).abs() < 1e-6 && y.abs() < 0.01, "{x} {y}");
@@ -979,7 +1024,11 @@ mod tests {
                 assert!((p.xyz[0] - 2.0).abs() < 1e-6, "{:?}", p.xyz);
                 assert!(p.xyz[1].abs() <= 0.21 && p.xyz[2] >= 0.0 && p.xyz[2] <= height + 0.02);
             }
-            let top = o.virtual_points.iter().map(|p| p.xyz[2]).fold(0.0, f64::max);
+            let top = o
+                .virtual_points
+                .iter()
+                .map(|p| p.xyz[2])
+                .fold(0.0, f64::max);
             assert!(top > height - 0.02, "the points fill the face up to {top}");
         }
     }

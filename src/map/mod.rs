@@ -101,11 +101,11 @@ pub struct MapObject {
     pub rgb: [u8; 3],
 }
 
+pub mod build;
 pub mod footprint;
 pub mod frame;
-pub mod pairing;
-pub mod build;
 pub mod fuse;
+pub mod output;
+pub mod pairing;
 pub mod truth;
 pub mod write;
-pub mod output;

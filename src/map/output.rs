@@ -587,11 +587,7 @@ pub fn write_overview_png(path: &Path, overview: &Overview<'_>) -> Result<(), Ou
 ///
 /// Text uses `font8x8`'s public-domain 8×8 bitmap font, drawn here pixel by pixel.
 pub fn render_overview(ov: &Overview<'_>) -> RgbImage {
-    let object_rects: Vec<[[f64; 2]; 4]> = ov
-        .objects
-        .iter()
-        .map(|o| object_rect(o, 0.0))
-        .collect();
+    let object_rects: Vec<[[f64; 2]; 4]> = ov.objects.iter().map(|o| object_rect(o, 0.0)).collect();
     let truth_rects: Vec<[[f64; 2]; 4]> = ov.truth.iter().map(|t| t.corners()).collect();
 
     // Extent of everything drawn.
@@ -650,8 +646,11 @@ pub fn render_overview(ov: &Overview<'_>) -> RgbImage {
     let plot = Rect::at(PAD_LEFT, PAD_TOP).of_size(plot_w as u32, plot_h as u32);
     // Objects are drawn at least MIN_DEPTH_PX deep, so their colour shows at any scale.
     let min_depth = MIN_DEPTH_PX / px_per_m;
-    let object_rects: Vec<[[f64; 2]; 4]> =
-        ov.objects.iter().map(|o| object_rect(o, min_depth)).collect();
+    let object_rects: Vec<[[f64; 2]; 4]> = ov
+        .objects
+        .iter()
+        .map(|o| object_rect(o, min_depth))
+        .collect();
 
     draw_grid(&mut img, &view, lo, hi, plot);
 

@@ -190,7 +190,11 @@ impl ImagePayload {
                 let channels = match encoding.as_str() {
                     "rgb8" | "bgr8" => 3,
                     "mono8" => 1,
-                    other => return Err(format!("image encoding `{other}` is not supported (rgb8, bgr8, mono8 are)")),
+                    other => {
+                        return Err(format!(
+                            "image encoding `{other}` is not supported (rgb8, bgr8, mono8 are)"
+                        ));
+                    }
                 };
                 if step < w * channels || data.len() < step * h.saturating_sub(1) + w * channels {
                     return Err(format!(
@@ -303,7 +307,9 @@ impl Pairer {
             self.scan_latest.iter_mut().for_each(|l| *l = None);
             self.odometry.clear();
             self.truth.clear();
-            self.stream_latest.iter_mut().for_each(|l| *l = f64::NEG_INFINITY);
+            self.stream_latest
+                .iter_mut()
+                .for_each(|l| *l = f64::NEG_INFINITY);
             self.latest = t;
             self.stream_latest[stream] = t;
             return false;
@@ -405,9 +411,7 @@ impl Pairer {
             .map(|q| {
                 q.iter()
                     .filter(|s| (scan_mid(s) - t).abs() <= self.config.max_scan_gap_s)
-                    .min_by(|a, b| {
-                        (scan_mid(a) - t).abs().total_cmp(&(scan_mid(b) - t).abs())
-                    })
+                    .min_by(|a, b| (scan_mid(a) - t).abs().total_cmp(&(scan_mid(b) - t).abs()))
                     .cloned()
             })
             .collect();
@@ -477,8 +481,18 @@ mod tests {
         assert!(track.at(1.04, &cfg).is_some() && track.at(1.2, &cfg).is_none());
         // Yaw interpolates through the wrap.
         let mut t2 = PoseTrack::default();
-        t2.push(OdomSample { t: 0.0, x: 0.0, y: 0.0, yaw: 3.1 });
-        t2.push(OdomSample { t: 0.1, x: 0.0, y: 0.0, yaw: -3.1 });
+        t2.push(OdomSample {
+            t: 0.0,
+            x: 0.0,
+            y: 0.0,
+            yaw: 3.1,
+        });
+        t2.push(OdomSample {
+            t: 0.1,
+            x: 0.0,
+            y: 0.0,
+            yaw: -3.1,
+        });
         let mid = t2.at(0.05, &cfg).unwrap().yaw;
         assert!((mid.abs() - std::f64::consts::PI).abs() < 1e-9, "{mid}");
     }
@@ -503,7 +517,11 @@ mod tests {
             // Bounded by the stall bound plus a second of every stream (50 + 2 x 5.5 + 2 Hz),
             // however long the stream runs.
             let bound = (p.config.stall_s + 1.5) * 63.0;
-            assert!((p.held() as f64) < bound, "buffers stay bounded: {}", p.held());
+            assert!(
+                (p.held() as f64) < bound,
+                "buffers stay bounded: {}",
+                p.held()
+            );
         }
         p.finish_into(&mut out);
         assert_eq!(p.counts.images, 8);

@@ -99,7 +99,11 @@ fn visible(
 ) -> bool {
     let p = Point3::new(o.position[0], o.position[1], 0.5 * o.height_m);
     let c = (world_from_base * base_from_camera).inverse() * p;
-    c.z > 0.3 && c.z < 5.0 && camera.project(&c).is_some_and(|uv| camera.contains(&uv, 0.0))
+    c.z > 0.3
+        && c.z < 5.0
+        && camera
+            .project(&c)
+            .is_some_and(|uv| camera.contains(&uv, 0.0))
 }
 
 /// Compares the map's objects with the truth. `min_frames`: a true object counts when the
@@ -169,9 +173,9 @@ pub fn evaluate(
             position_true_m: o.position,
             position_true_odom_m: seen[ti].1.map(|p| [p.x, p.y]),
             map_position_m: m.map(|m| m.position_m),
-            position_error_cm: m.zip(seen[ti].1).map(|(m, at)| {
-                100.0 * (Point2::new(m.position_m[0], m.position_m[1]) - at).norm()
-            }),
+            position_error_cm: m
+                .zip(seen[ti].1)
+                .map(|(m, at)| 100.0 * (Point2::new(m.position_m[0], m.position_m[1]) - at).norm()),
             position_error_world_cm: m.map(|m| {
                 100.0
                     * (Vector2::new(m.position_m[0], m.position_m[1])
@@ -259,16 +263,26 @@ mod tests {
             .map(|k| {
                 let x = 0.05 * k as f64;
                 TruthFrame {
-                    odom: OdomSample { t: k as f64, x: x + 0.1, y: 0.0, yaw: 0.0 },
-                    truth: OdomSample { t: k as f64, x, y: 0.0, yaw: 0.0 },
+                    odom: OdomSample {
+                        t: k as f64,
+                        x: x + 0.1,
+                        y: 0.0,
+                        yaw: 0.0,
+                    },
+                    truth: OdomSample {
+                        t: k as f64,
+                        x,
+                        y: 0.0,
+                        yaw: 0.0,
+                    },
                 }
             })
             .collect();
         let objects = vec![
-            map_object(0, 3.12, 0.5, 0.51),  // object 0, 2 cm off in the odom frame
-            map_object(1, 3.18, 0.45, 0.5),  // a duplicate of object 0
-            map_object(2, 4.1, -0.6, 0.49),  // object 1, exact
-            map_object(3, 1.0, 2.5, 0.3),    // nothing there
+            map_object(0, 3.12, 0.5, 0.51), // object 0, 2 cm off in the odom frame
+            map_object(1, 3.18, 0.45, 0.5), // a duplicate of object 0
+            map_object(2, 4.1, -0.6, 0.49), // object 1, exact
+            map_object(3, 1.0, 2.5, 0.3),   // nothing there
         ];
         let e = evaluate(&truth, &frames, &objects, &cam, &bfc, 3);
         assert_eq!(e.objects_in_scene, 3);

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use crate::map::PointSource;
 use crate::map::build::MapResult;
 use crate::map::output::{
-    Overview, OutputError, TruthFootprint, write_map_mcap, write_map_pcd, write_map_ply,
+    OutputError, Overview, TruthFootprint, write_map_mcap, write_map_pcd, write_map_ply,
     write_objects_csv, write_objects_json, write_overview_png,
 };
 

@@ -229,7 +229,10 @@ pub fn drive_scene(seed: u64, trajectory: &Trajectory, seconds: f64) -> (Scene, 
         side = -side;
         along += rng.random_range(1.0..1.3);
     }
-    let (mut lo, mut hi) = ([DRIVE_START.0, DRIVE_START.1], [DRIVE_START.0, DRIVE_START.1]);
+    let (mut lo, mut hi) = (
+        [DRIVE_START.0, DRIVE_START.1],
+        [DRIVE_START.0, DRIVE_START.1],
+    );
     let mut t = 0.0;
     while t <= seconds {
         let (x, y, _) = trajectory.at(t);
