@@ -39,6 +39,10 @@ enum Command {
         /// Board poses.
         #[arg(long, default_value_t = 15)]
         poses: usize,
+        /// Then drive the calibrated robot past objects for this long and map the log (0: stop
+        /// after the calibration).
+        #[arg(long, default_value_t = 32.0)]
+        drive_seconds: f64,
         /// Print one JSON object instead of the table.
         #[arg(long)]
         json: bool,
@@ -323,6 +327,7 @@ fn run() -> Result<()> {
             out,
             seed,
             poses,
+            drive_seconds,
             json,
         } => {
             let start = Instant::now();
@@ -349,12 +354,38 @@ fn run() -> Result<()> {
             .map_err(|e| anyhow::anyhow!(e))
             .context("calibrating")?;
             let calib_s = calib_start.elapsed().as_secs_f64();
+            // Then the main job: drive the robot as built past objects, map the log.
+            let map = if drive_seconds > 0.0 {
+                let as_built = lidarcam::demo::as_built_rig(&rig, &sim.truth);
+                let log = out.join("drive.mcap");
+                let mut dcfg = lidarcam::sim::drive::DriveConfig::new(drive_seconds, seed);
+                // One sample per pixel: the demo renders in seconds, the detector copes.
+                dcfg.samples_per_side = 1;
+                lidarcam::sim::drive::simulate_drive(&as_built, &dcfg, &log)
+                    .context("simulating the drive")?;
+                let result = cli::map::map_log(
+                    &files.rig,
+                    &log,
+                    None,
+                    &lidarcam::map::build::MapConfig::default(),
+                    !json,
+                )?;
+                let map_files = lidarcam::map::write::write_map_outputs(&out.join("map"), &result)
+                    .context("writing the map")?;
+                Some((result, map_files, log))
+            } else {
+                None
+            };
             if json {
                 let mut v = serde_json::to_value(&report)?;
                 v["files"] = serde_json::to_value(&files)?;
                 v["session_dir"] = serde_json::to_value(&session_dir)?;
                 v["seed"] = seed.into();
                 v["calibration_seconds"] = calib_s.into();
+                if let Some((result, map_files, log)) = &map {
+                    v["map"] = cli::map::report_json(result, map_files);
+                    v["drive_log"] = serde_json::to_value(log)?;
+                }
                 v["total_seconds"] = start.elapsed().as_secs_f64().into();
                 print_json(&v)?;
             } else {
@@ -363,13 +394,33 @@ fn run() -> Result<()> {
                 println!();
                 print!("{}", notes(&report));
                 println!(
-                    "\nwrote {} and {} overlays under {}; calibration took {:.2} s (detection included), the whole demo {:.1} s",
+                    "\nwrote {} and {} overlays under {}; calibration took {:.2} s (detection included)",
                     files.rig.display(),
                     files.overlays.len(),
                     out.display(),
                     calib_s,
-                    start.elapsed().as_secs_f64()
                 );
+                if let Some((result, map_files, log)) = &map {
+                    let r = &result.report;
+                    println!(
+                        "\nthen drove {drive_seconds} s past {} objects ({}) and mapped {} frames ({} skipped) in {:.1} s:\n",
+                        result.truth_objects.len(),
+                        log.display(),
+                        r.frames,
+                        r.frames_skipped,
+                        r.seconds
+                    );
+                    print!("{}", cli::map::object_table(r));
+                    println!(
+                        "\nwrote {} (the camera and LiDAR mounting is off by up to a degree, as on a real robot: the calibration finds the LiDARs relative to the camera, the camera's own mounting stays nominal)",
+                        map_files
+                            .iter()
+                            .map(|f| f.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
+                }
+                println!("the whole demo took {:.1} s", start.elapsed().as_secs_f64());
             }
         }
         Command::Sim {

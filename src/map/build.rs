@@ -548,34 +548,33 @@ impl State {
             noise_m,
         );
         let t3 = Instant::now();
-        if let Some((dir, every)) = &config.frames_dir {
-            if frame.index % (*every).max(1) == 0 {
-                let hits: Vec<Vec<nalgebra::Point2<f64>>> = placed
-                    .iter()
-                    .map(|s| {
-                        s.iter()
-                            .flat_map(|s| s.points.iter())
-                            .filter_map(|p| p.pixel.map(|px| rig.raw_from_geometry(&px)))
-                            .collect()
-                    })
-                    .collect();
-                let polys: Vec<Vec<[f32; 2]>> =
-                    detected.iter().map(|d| d.polygon.clone()).collect();
-                let objects: Vec<(usize, String)> = result
-                    .objects
-                    .iter()
-                    .map(|o| (o.contour, String::new()))
-                    .collect();
-                let img = crate::overlay::draw_map_frame(
-                    &image,
-                    &polys,
-                    &objects,
-                    &hits,
-                    edge_image.as_ref(),
-                );
-                let _ = std::fs::create_dir_all(dir);
-                let _ = img.save(dir.join(format!("frame_{:05}.png", frame.index)));
-            }
+        if let Some((dir, every)) = &config.frames_dir
+            && frame.index.is_multiple_of((*every).max(1))
+        {
+            let hits: Vec<Vec<nalgebra::Point2<f64>>> = placed
+                .iter()
+                .map(|s| {
+                    s.iter()
+                        .flat_map(|s| s.points.iter())
+                        .filter_map(|p| p.pixel.map(|px| rig.raw_from_geometry(&px)))
+                        .collect()
+                })
+                .collect();
+            let polys: Vec<Vec<[f32; 2]>> = detected.iter().map(|d| d.polygon.clone()).collect();
+            let objects: Vec<(usize, String)> = result
+                .objects
+                .iter()
+                .map(|o| (o.contour, String::new()))
+                .collect();
+            let img = crate::overlay::draw_map_frame(
+                &image,
+                &polys,
+                &objects,
+                &hits,
+                edge_image.as_ref(),
+            );
+            let _ = std::fs::create_dir_all(dir);
+            let _ = img.save(dir.join(format!("frame_{:05}.png", frame.index)));
         }
         self.contours += detected.len() as u64;
         self.contours_unplaced += result.contours_unplaced as u64;

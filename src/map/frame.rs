@@ -64,10 +64,10 @@ pub struct LidarView {
 impl LidarView {
     /// Geometry pixel of a scan-plane point, `None` behind the camera.
     pub fn project(&self, p: &Point2<f64>) -> Option<Point2<f64>> {
-        if let Some(c) = &self.camera_from_lidar {
-            if (c * Point3::new(p.x, p.y, 0.0)).z < 0.05 {
-                return None;
-            }
+        if let Some(c) = &self.camera_from_lidar
+            && (c * Point3::new(p.x, p.y, 0.0)).z < 0.05
+        {
+            return None;
         }
         let q = self.homography * Vector3::new(p.x, p.y, 1.0);
         if q.z * self.front_sign <= 1e-9 {
@@ -449,35 +449,38 @@ fn ray_height_at(
     (s > 0.0).then(|| lidar_height + o.z + s * d.z)
 }
 
-/// An object's height from its per-column heights `(u, h)`: the robust maximum (see
-/// [`robust_max`]), for a round object whose axis projects to column `axis.0` within `axis.1`
-/// columns of it. Neighbouring columns within one edge-map pixel (`step` columns) share their
-/// outline, so one column per edge-map pixel is taken: a gap of one pixel in the outline, where
-/// the scan up the column went on to whatever stands behind, is then one stray column.
+/// An object's height from its per-column heights `(u, h)`, for a round object whose axis
+/// projects to column `axis.0` within `axis.1` columns of it: the highest column but those
+/// standing far above both neighbours (a column that climbed through a gap in the outline to
+/// whatever stands behind; a pointed top rises from its neighbours by their slope only).
+/// Neighbouring columns within one edge-map pixel (`step` columns) share their outline: one
+/// column per edge-map pixel is taken.
 fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> Option<f64> {
-    let near: Vec<f64> = heights
+    let h: Vec<f64> = heights
         .iter()
         .filter(|(c, _)| axis.is_none_or(|(u, half)| (c - u).abs() <= half))
         .map(|(_, h)| *h)
         .step_by(step.max(1))
         .collect();
-    robust_max(&near)
-}
-
-/// Robust top of a per-column height profile: the largest value of its 3-column running
-/// median (one stray column cannot raise it).
-fn robust_max(values: &[f64]) -> Option<f64> {
-    match values.len() {
-        0 => None,
-        1 | 2 => values.iter().copied().reduce(f64::min),
-        n => (1..n - 1)
-            .map(|i| {
-                let mut w = [values[i - 1], values[i], values[i + 1]];
-                w.sort_by(f64::total_cmp);
-                w[1]
-            })
-            .reduce(f64::max),
-    }
+    let n = h.len();
+    // A column is plausible when it rises above a neighbour by no more than that
+    // neighbour's own slope allows (plus 3 cm of outline noise).
+    let plausible = |i: usize| {
+        let side = |j: Option<usize>, k: Option<usize>| match (j, k) {
+            (Some(j), Some(k)) => h[i] <= h[j] + 1.5 * (h[j] - h[k]).abs() + 0.03,
+            (Some(j), None) => h[i] <= h[j] + 0.03,
+            _ => false,
+        };
+        let at = |d: isize| {
+            let j = i as isize + d;
+            (j >= 0 && (j as usize) < n).then_some(j as usize)
+        };
+        n == 1 || side(at(-1), at(-2)) || side(at(1), at(2))
+    };
+    (0..n)
+        .filter(|&i| plausible(i))
+        .map(|i| h[i])
+        .reduce(f64::max)
 }
 
 /// The detector's thinned outline pixels, to find where an object's outline lies above a
@@ -490,17 +493,27 @@ pub struct EdgeMap<'a> {
 }
 
 impl EdgeMap<'_> {
-    fn is_edge(&self, raw: &Point2<f64>) -> bool {
+    fn at(&self, x: i64, y: i64) -> bool {
         let (w, h) = self.edges.dimensions();
-        let x = ((raw.x + 0.5) / self.scale.0 - 0.5).round() as i64;
-        let y = ((raw.y + 0.5) / self.scale.1 - 0.5).round() as i64;
-        // One column: an outline crossing it has a pixel in it (8-connected curves do), and
-        // a wider look would stop on the sides of a pointed top before reaching its tip.
         x >= 0
             && y >= 0
             && (x as u32) < w
             && (y as u32) < h
             && self.edges.get_pixel(x as u32, y as u32)[0] > 0
+    }
+
+    /// Whether an outline crosses the column at this pixel: an outline pixel in the column
+    /// (8-connected curves have one in every column they span), or a gap of up to two pixels
+    /// in a horizontal run of outline (which the thinning leaves): two outline pixels in a row
+    /// on each side within three pixels. The steep sides of a pointed top have one pixel per
+    /// row, so they do not close over the column below the tip.
+    fn is_edge(&self, raw: &Point2<f64>) -> bool {
+        let x = ((raw.x + 0.5) / self.scale.0 - 0.5).round() as i64;
+        let y = ((raw.y + 0.5) / self.scale.1 - 0.5).round() as i64;
+        let run = |a: i64, b: i64| self.at(a, y) && self.at(b, y);
+        self.at(x, y)
+            || ((run(x - 1, x - 2) || run(x - 2, x - 3))
+                && (run(x + 1, x + 2) || run(x + 2, x + 3)))
     }
 }
 
@@ -582,6 +595,9 @@ pub fn object_segments(scan: &PlacedScan, max_width_m: f64) -> Vec<usize> {
         .collect()
 }
 
+/// A LiDAR point in its frame and its geometry pixel.
+type Hit = (Point2<f64>, Point2<f64>);
+
 /// Processes one frame: the image's contours against both placed scans. Each run of the
 /// lowest LiDAR's hits (a scan segment) that falls inside a contour is one object; a higher
 /// LiDAR's hits over the same columns and the same floor position join it.
@@ -627,7 +643,7 @@ pub fn process_frame(
         raw.x >= 0.0 && raw.y >= 0.0 && raw.x <= w - 1.0 && raw.y <= h - 1.0
     };
     // Per LiDAR and segment: the in-view points (with pixels) of the segment.
-    let in_view: Vec<Vec<Vec<(Point2<f64>, Point2<f64>)>>> = scans
+    let in_view: Vec<Vec<Vec<Hit>>> = scans
         .iter()
         .map(|s| {
             let Some(s) = s else { return Vec::new() };
@@ -798,20 +814,19 @@ pub fn process_frame(
                     continue;
                 }
                 tops.push((uf, top, bottom, v1, pos));
-                if let Some((hl, hc)) = &high {
-                    if let Some(v2) = hc.row(uf) {
-                        if v1 - v2 > 2.0 {
-                            let k = (rig.lidars[*hl].height_m - h1) / (v1 - v2);
-                            pf_factors.push(k);
-                            pf_heights.push((uf, h1 + (v1 - top) * k));
-                        }
-                    }
+                if let Some((hl, hc)) = &high
+                    && let Some(v2) = hc.row(uf)
+                    && v1 - v2 > 2.0
+                {
+                    let k = (rig.lidars[*hl].height_m - h1) / (v1 - v2);
+                    pf_factors.push(k);
+                    pf_heights.push((uf, h1 + (v1 - top) * k));
                 }
                 let axis = round_axis.unwrap_or(pos);
-                if let Some((o, d)) = rig.ray_in_lidar(low, &Point2::new(uf, top)) {
-                    if let Some(z) = ray_height_at(&o, &d, &axis, h1) {
-                        ray_heights.push((uf, z));
-                    }
+                if let Some((o, d)) = rig.ray_in_lidar(low, &Point2::new(uf, top))
+                    && let Some(z) = ray_height_at(&o, &d, &axis, h1)
+                {
+                    ray_heights.push((uf, z));
                 }
             }
             if tops.is_empty() {
@@ -1045,8 +1060,22 @@ mod tests {
     }
 
     #[test]
-    fn robust_max_ignores_one_stray_column() {
-        assert_eq!(robust_max(&[1.0, 1.1, 5.0, 1.05, 1.0]), Some(1.1));
-        assert_eq!(robust_max(&[]), None);
+    fn object_top_keeps_a_pointed_top_and_drops_a_column_that_climbed() {
+        let cols = |h: &[f64]| {
+            h.iter()
+                .enumerate()
+                .map(|(i, h)| (i as f64, *h))
+                .collect::<Vec<_>>()
+        };
+        // A flat top with one column through a gap to the wall behind.
+        let flat = cols(&[0.34, 0.35, 0.35, 2.2, 0.35, 0.34]);
+        assert_eq!(object_top(&flat, None, 1), Some(0.35));
+        // A cone's profile: the tip rises from its neighbours by their slope only.
+        let cone = cols(&[0.15, 0.22, 0.3, 0.37, 0.44, 0.36, 0.29]);
+        assert_eq!(object_top(&cone, None, 1), Some(0.44));
+        // Within the axis window only, and one column per edge-map pixel.
+        assert_eq!(object_top(&cone, Some((4.0, 1.0)), 1), Some(0.44));
+        assert_eq!(object_top(&cols(&[0.3, 0.3, 0.5, 0.5]), None, 2), Some(0.5));
+        assert_eq!(object_top(&[], None, 1), None);
     }
 }
