@@ -456,12 +456,8 @@ fn ray_height_at(
 /// Neighbouring columns within one edge-map pixel (`step` columns) share their outline: one
 /// column per edge-map pixel is taken.
 fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> Option<f64> {
-    let h: Vec<f64> = heights
-        .iter()
-        .filter(|(c, _)| axis.is_none_or(|(u, half)| (c - u).abs() <= half))
-        .map(|(_, h)| *h)
-        .step_by(step.max(1))
-        .collect();
+    let stepped: Vec<(f64, f64)> = heights.iter().copied().step_by(step.max(1)).collect();
+    let h: Vec<f64> = stepped.iter().map(|(_, h)| *h).collect();
     let n = h.len();
     // A column is plausible when it rises above a neighbour by no more than that
     // neighbour's own slope allows (plus 3 cm of outline noise).
@@ -478,6 +474,7 @@ fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> 
         n == 1 || side(at(-1), at(-2)) || side(at(1), at(2))
     };
     (0..n)
+        .filter(|&i| axis.is_none_or(|(u, half)| (stepped[i].0 - u).abs() <= half))
         .filter(|&i| plausible(i))
         .map(|i| h[i])
         .reduce(f64::max)
@@ -1075,7 +1072,8 @@ mod tests {
         assert_eq!(object_top(&cone, None, 1), Some(0.44));
         // Within the axis window only, and one column per edge-map pixel.
         assert_eq!(object_top(&cone, Some((4.0, 1.0)), 1), Some(0.44));
-        assert_eq!(object_top(&cols(&[0.3, 0.3, 0.5, 0.5]), None, 2), Some(0.5));
+        let rising = cols(&[0.3, 0.3, 0.4, 0.4, 0.5, 0.5]);
+        assert_eq!(object_top(&rising, None, 2), Some(0.5));
         assert_eq!(object_top(&[], None, 1), None);
     }
 }
