@@ -65,6 +65,7 @@ fn a_short_drive_maps_every_object_once_against_the_truth() {
     assert!(v["frames_skipped"].as_u64().unwrap() <= 2);
     assert_eq!(v["objects_true"], 3, "{v}");
     assert_eq!(v["objects_found"], 3, "{v}");
+    assert_eq!(v["objects_missed"], 0);
     assert_eq!(v["objects_duplicated"], 0);
     assert_eq!(v["objects_invented"], 0);
     // With the wheel odometry's drift removed at the times the camera saw each object.
@@ -391,4 +392,30 @@ fn a_rig_without_calibration_is_refused() {
         err.contains("no calibration") && err.contains("calibrate vboard"),
         "{err}"
     );
+}
+
+#[test]
+fn the_demo_calibrates_drives_and_maps() {
+    let out = tempdir("map-demo");
+    let v = map_json(&[
+        "demo",
+        "--out",
+        s(&out),
+        "--seed",
+        "2",
+        "--poses",
+        "10",
+        "--drive-seconds",
+        "24",
+        "--json",
+    ]);
+    assert_eq!(v["lidars"].as_array().unwrap().len(), 2);
+    let map = &v["map"];
+    assert!(map["frames"].as_u64().unwrap() > 80, "{map}");
+    assert_eq!(map["objects_found"], map["objects_true"], "{map}");
+    assert_eq!(map["objects_invented"], 0);
+    for f in lidarcam::map::write::MAP_FILES {
+        assert!(out.join("map").join(f).is_file(), "{f}");
+    }
+    assert!(out.join("drive.mcap").is_file() && out.join("calibrated-rig.toml").is_file());
 }

@@ -134,8 +134,8 @@ pub fn object_table(report: &MapReport) -> String {
     }
     if let Some(t) = &report.truth {
         s.push_str(&format!(
-            "\nagainst the truth: {} objects seen, {} found, {} duplicated, {} invented\n",
-            t.objects_true, t.objects_found, t.objects_duplicated, t.objects_invented
+            "\nagainst the truth: {} objects seen, {} found, {} missed, {} duplicated, {} invented\n",
+            t.objects_true, t.objects_found, t.objects_missed, t.objects_duplicated, t.objects_invented
         ));
         s.push_str(&format!(
             "{:>5} {:>8} {:>8} {:>6} {:>10} {:>12} {:>10} {:>10}\n",
@@ -192,6 +192,7 @@ pub fn report_json(result: &MapResult, files: &[PathBuf]) -> serde_json::Value {
     if let Some(t) = &r.truth {
         v["objects_true"] = t.objects_true.into();
         v["objects_found"] = t.objects_found.into();
+        v["objects_missed"] = t.objects_missed.into();
         v["objects_duplicated"] = t.objects_duplicated.into();
         v["objects_invented"] = t.objects_invented.into();
         v["position_error_cm"] = serde_json::to_value(t.position_error_cm).unwrap_or_default();

@@ -300,7 +300,11 @@ pub fn build_map(
     let t_fuse = Instant::now();
     let mut objects = state.tracker.finish(config.min_frames);
     refine_outlines(&mut objects, &state.footprints);
-    let points = state.voxels.points();
+    let mut points = state.voxels.points();
+    // Virtual points of observations that never became an object (seen too rarely), or that
+    // stand beyond an object's footprint or above its height, are dropped: each virtual point
+    // must belong to an object of the map.
+    points.retain(|p| p.source == PointSource::Lidar || belongs_to_an_object(p, &objects));
     state.times.fusion_ms += t_fuse.elapsed().as_secs_f64() * 1e3;
     let truth_eval = match (&state.truth, map_rig.camera.as_ref()) {
         (Some(truth), Some(camera)) if !state.truth_frames.is_empty() => {
@@ -348,6 +352,19 @@ pub fn build_map(
         points,
         path: state.path,
         truth_objects: state.truth.map(|t| t.objects).unwrap_or_default(),
+    })
+}
+
+fn belongs_to_an_object(p: &MapPoint, objects: &[MapObject]) -> bool {
+    objects.iter().any(|o| {
+        let reach = 0.5 * o.width_m.max(o.depth_m.unwrap_or(0.0)) * std::f64::consts::SQRT_2 + 0.1;
+        let d =
+            ((p.xyz[0] - o.position_m[0]).powi(2) + (p.xyz[1] - o.position_m[1]).powi(2)).sqrt();
+        let top = o
+            .height_ray_m
+            .or(o.height_m)
+            .map_or(f64::INFINITY, |h| h * 1.1 + 0.05);
+        d <= reach && p.xyz[2] <= top
     })
 }
 

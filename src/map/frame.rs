@@ -459,6 +459,13 @@ fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> 
     let stepped: Vec<(f64, f64)> = heights.iter().copied().step_by(step.max(1)).collect();
     let h: Vec<f64> = stepped.iter().map(|(_, h)| *h).collect();
     let n = h.len();
+    // Wider gaps: a run of columns that climbed together stands far above the object's
+    // median column; a pointed top does not (a cone's tip is less than twice its median).
+    let mut sorted = h.clone();
+    sorted.sort_by(f64::total_cmp);
+    let cap = sorted
+        .get(n / 2)
+        .map_or(f64::INFINITY, |m| m + (0.8 * m).max(0.15));
     // A column is plausible when it rises above a neighbour by no more than that
     // neighbour's own slope allows (plus 3 cm of outline noise).
     let plausible = |i: usize| {
@@ -475,7 +482,7 @@ fn object_top(heights: &[(f64, f64)], axis: Option<(f64, f64)>, step: usize) -> 
     };
     (0..n)
         .filter(|&i| axis.is_none_or(|(u, half)| (stepped[i].0 - u).abs() <= half))
-        .filter(|&i| plausible(i))
+        .filter(|&i| h[i] <= cap && plausible(i))
         .map(|i| h[i])
         .reduce(f64::max)
 }
@@ -829,20 +836,21 @@ pub fn process_frame(
             if tops.is_empty() {
                 continue;
             }
+            // A round object peaks over its axis; see object_top for the columns it leaves out.
+            let axis_u = round_axis
+                .and_then(|c| rig.lidars[low].project(&c))
+                .map(|px| (px.x, (0.25 * (u_hi - u_lo)).max(3.0)));
+            let step = edges.map_or(1, |e| e.scale.0.round().max(1.0) as usize);
+            let (top_pf, top_ray) = (
+                object_top(&pf_heights, axis_u, step),
+                object_top(&ray_heights, axis_u, step),
+            );
+            // Cut by the image's top edge: what is seen is a lower bound, not a height (it
+            // still bounds the virtual points).
             let (height_m, height_ray_m) = if cut_at_top {
                 (None, None)
             } else {
-                // A round object peaks over its axis; a box's top is flat, and the median
-                // column is proof against columns where the outline had a gap (the scan up
-                // the column then went on to whatever stands behind).
-                let axis_u = round_axis
-                    .and_then(|c| rig.lidars[low].project(&c))
-                    .map(|px| (px.x, (0.25 * (u_hi - u_lo)).max(3.0)));
-                let step = edges.map_or(1, |e| e.scale.0.round().max(1.0) as usize);
-                (
-                    object_top(&pf_heights, axis_u, step),
-                    object_top(&ray_heights, axis_u, step),
-                )
+                (top_pf, top_ray)
             };
             // The proportion factor of the object: median over the columns both LiDARs hit.
             pf_factors.sort_by(f64::total_cmp);
@@ -854,9 +862,7 @@ pub fn process_frame(
             let mut virtual_points = Vec::new();
             let mut rgb_sum = [0u64; 3];
             // Nothing above the object's top (columns where the outline had a gap).
-            let z_max = height_ray_m
-                .or(height_m)
-                .map_or(f64::INFINITY, |h| h + 0.02);
+            let z_max = top_ray.or(top_pf).map_or(f64::INFINITY, |h| h + 0.02);
             let step = config.virtual_step_px.max(1);
             for &(uf, top, bottom, v1, pos) in tops.iter().step_by(step) {
                 let mut v = top;
@@ -1067,6 +1073,9 @@ mod tests {
         // A flat top with one column through a gap to the wall behind.
         let flat = cols(&[0.34, 0.35, 0.35, 2.2, 0.35, 0.34]);
         assert_eq!(object_top(&flat, None, 1), Some(0.35));
+        // And a run of them.
+        let run = cols(&[0.34, 0.35, 2.1, 2.1, 2.1, 0.35, 0.34, 0.35]);
+        assert_eq!(object_top(&run, None, 1), Some(0.35));
         // A cone's profile: the tip rises from its neighbours by their slope only.
         let cone = cols(&[0.15, 0.22, 0.3, 0.37, 0.44, 0.36, 0.29]);
         assert_eq!(object_top(&cone, None, 1), Some(0.44));

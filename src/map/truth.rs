@@ -62,6 +62,8 @@ pub struct TruthEvaluation {
     pub objects_true: usize,
     pub objects_in_scene: usize,
     pub objects_found: usize,
+    /// True objects without a map object.
+    pub objects_missed: usize,
     /// Map objects beyond the first on one true object.
     pub objects_duplicated: usize,
     /// Map objects near no true object.
@@ -201,6 +203,7 @@ pub fn evaluate(
         objects_true: (0..truth.objects.len()).filter(|&t| is_true(t)).count(),
         objects_in_scene: truth.objects.len(),
         objects_found: found.len(),
+        objects_missed: (0..truth.objects.len()).filter(|&t| is_true(t)).count() - found.len(),
         objects_duplicated: (0..objects.len())
             .filter(|&mi| truth_of_map[mi].is_none() && near_some_truth[mi])
             .count(),
@@ -288,6 +291,7 @@ mod tests {
         assert_eq!(e.objects_in_scene, 3);
         assert_eq!(e.objects_true, 2, "the one behind the robot was never seen");
         assert_eq!(e.objects_found, 2);
+        assert_eq!(e.objects_missed, 0);
         assert_eq!(e.objects_duplicated, 1);
         assert_eq!(e.objects_invented, 1);
         assert!((e.position_error_cm.unwrap() - 1.0).abs() < 1e-9, "{e:?}");
