@@ -44,3 +44,11 @@ pub fn lidarcam(args: &[&str]) -> (bool, String, String) {
 pub fn link_path(name: &str) -> std::path::PathBuf {
     std::env::temp_dir().join(format!("lidarcam-{}-{name}", std::process::id()))
 }
+
+/// Held by tests that time a device over a pseudo-terminal and by tests that load both cores
+/// for seconds (a drive's simulation and map), so that the one never runs beside the other: a
+/// starved emulator loses bytes the way a faulty line does, which the device tests count.
+pub fn cpu_exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}

@@ -73,6 +73,7 @@ fn check_scans(
 
 #[test]
 fn identity_health_and_scan_modes() {
+    let _exclusive = crate::common::cpu_exclusive();
     for (model, name, motor_cmd) in [
         (LidarModel::A1, "A1M8", None),
         (LidarModel::A2, "A2M8", Some("SET_MOTOR_PWM")),
@@ -108,6 +109,7 @@ fn identity_health_and_scan_modes() {
 
 #[test]
 fn standard_express_and_dense_scans_see_the_simulated_room() {
+    let _exclusive = crate::common::cpu_exclusive();
     for (model, mode, factor) in [
         (LidarModel::A1, "Standard", 1.0),
         (LidarModel::A1, "Express", 2.0),
@@ -133,6 +135,7 @@ fn standard_express_and_dense_scans_see_the_simulated_room() {
 
 #[test]
 fn the_typical_mode_is_chosen_when_decodable() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_emu, config) = emulator("typical", LidarModel::A1, Faults::default());
     let mut lidar = connect(&config);
     assert_eq!(lidar.choose_mode(None).unwrap().name, "Express");
@@ -144,6 +147,7 @@ fn the_typical_mode_is_chosen_when_decodable() {
 
 #[test]
 fn junk_and_dropped_bytes_are_resynchronised_and_counted() {
+    let _exclusive = crate::common::cpu_exclusive();
     let faults = Faults {
         // About 10 bursts of junk a second (the emulator writes every 5 ms), and one byte in
         // 1000 lost: about 10 a second, so a second of scans is sure to see both.
@@ -168,6 +172,7 @@ fn junk_and_dropped_bytes_are_resynchronised_and_counted() {
 
 #[test]
 fn a_hang_up_is_followed_by_reconnection() {
+    let _exclusive = crate::common::cpu_exclusive();
     let faults = Faults {
         hangup_every_s: Some(1.2),
         down_for_s: 0.7,
@@ -194,6 +199,7 @@ fn a_hang_up_is_followed_by_reconnection() {
 
 #[test]
 fn a_stall_restarts_the_scan() {
+    let _exclusive = crate::common::cpu_exclusive();
     let faults = Faults {
         stall_every_s: Some(0.8),
         stall_for_s: 2.6,
@@ -213,6 +219,7 @@ fn a_stall_restarts_the_scan() {
 
 #[test]
 fn a_different_device_is_refused_by_serial_number() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_emu, config) = emulator("serial", LidarModel::A1, Faults::default());
     let mut c = RplidarConfig::new(config.link.to_str().unwrap(), 115_200);
     c.expected_serial = Some("00112233445566778899AABBCCDDEEFF".into());
@@ -238,6 +245,7 @@ fn a_different_device_is_refused_by_serial_number() {
 
 #[test]
 fn a_silent_port_times_out_with_a_clear_error() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_master, slave) = serialport::TTYPort::pair().unwrap();
     let path = slave.name().unwrap();
     let start = Instant::now();
@@ -263,6 +271,7 @@ fn read_reply(port: &mut dyn serialport::SerialPort) -> (Descriptor, Vec<u8>) {
 
 #[test]
 fn the_sdk_request_sequence_is_answered_in_order() {
+    let _exclusive = crate::common::cpu_exclusive();
     // Reference section 1.9: what ultra_simple sends to an A1 (fw 1.29).
     let (_emu, config) = emulator("sdk", LidarModel::A1, Faults::default());
     let mut port = serialport::new(config.link.to_str().unwrap(), 115_200)
@@ -341,6 +350,7 @@ fn the_sdk_request_sequence_is_answered_in_order() {
 
 #[test]
 fn cli_info_scan_capture_and_offline_decode() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_emu, config) = emulator("cli", LidarModel::A1, Faults::default());
     let port = config.link.to_str().unwrap().to_string();
     let (ok, out, err) = lidarcam(&["lidar", "info", "--port", &port, "--json"]);
@@ -420,6 +430,7 @@ fn cli_info_scan_capture_and_offline_decode() {
 
 #[test]
 fn cli_bad_input_gets_clear_errors() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (ok, _, err) = lidarcam(&["lidar", "info", "--port", "/nonexistent/ttyUSB9"]);
     assert!(!ok);
     assert!(err.contains("cannot open /nonexistent/ttyUSB9"), "{err}");
@@ -454,6 +465,7 @@ fn cli_bad_input_gets_clear_errors() {
 
 #[test]
 fn a_truncated_capture_yields_what_it_holds() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_emu, config) = emulator("truncated", LidarModel::A1, Faults::default());
     let mut lidar = connect(&config);
     let capture = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));

@@ -78,6 +78,7 @@ fn read_scans(path: &Path) -> (Vec<LaserScan>, LogReader) {
 
 #[test]
 fn mcap_round_trip_scan_by_scan() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-roundtrip");
     let path = dir.join("scans.mcap");
     let original = scans(30, 1);
@@ -119,6 +120,7 @@ fn mcap_round_trip_scan_by_scan() {
 
 #[test]
 fn a_log_cut_at_any_byte_keeps_every_complete_chunk() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-cut");
     let path = dir.join("full.mcap");
     let original = scans(40, 2);
@@ -155,6 +157,7 @@ fn a_log_cut_at_any_byte_keeps_every_complete_chunk() {
 
 #[test]
 fn damage_in_the_middle_is_skipped_and_reading_resumes() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-corrupt");
     let path = dir.join("full.mcap");
     let original = scans(40, 3);
@@ -196,6 +199,7 @@ fn damage_in_the_middle_is_skipped_and_reading_resumes() {
 
 #[test]
 fn random_bytes_and_wrong_files_give_clear_errors() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-bad");
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"not a log at all").unwrap();
@@ -216,6 +220,7 @@ fn random_bytes_and_wrong_files_give_clear_errors() {
 
 #[test]
 fn ros1_bags_read_like_mcap_logs() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-bag");
     let path = dir.join("scans.bag");
     let original = scans(12, 4);
@@ -305,6 +310,7 @@ fn record_args(rig: &Path, out: &Path, links: &[PathBuf]) -> Vec<String> {
 
 #[test]
 fn record_two_emulated_lidars_and_read_back_scan_by_scan() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-record");
     let (_emus, links) = emulators("record");
     let out = dir.join("rec.mcap");
@@ -387,6 +393,7 @@ fn record_two_emulated_lidars_and_read_back_scan_by_scan() {
 
 #[test]
 fn a_killed_recorder_leaves_a_readable_log() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-kill");
     let (_emus, links) = emulators("kill");
     let out = dir.join("killed.mcap");
@@ -433,6 +440,7 @@ fn agreement(
 
 #[test]
 fn sim_drive_logs_agree_with_their_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("sim-drive");
     let out = dir.join("drive.mcap");
     let rig = default_rig();
@@ -517,6 +525,7 @@ fn record_rig(
 
 #[test]
 fn identical_lidars_are_told_apart_by_serial_number() {
+    let _exclusive = crate::common::cpu_exclusive();
     // Two A1s whose ports came up swapped: the rig's serials put each back in its place.
     let dir = tempdir("log-serial");
     let mut rig = default_rig();
@@ -555,6 +564,7 @@ fn identical_lidars_are_told_apart_by_serial_number() {
 
 #[test]
 fn record_takes_the_camera_from_an_image_folder() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-camera");
     let frames = dir.join("frames");
     std::fs::create_dir_all(&frames).unwrap();
@@ -589,6 +599,7 @@ fn record_takes_the_camera_from_an_image_folder() {
 
 #[test]
 fn record_refuses_unknown_lidars_and_dead_ports() {
+    let _exclusive = crate::common::cpu_exclusive();
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
     let out = tempdir("log-record-bad").join("x.mcap");
     let (rig, out_arg) = (rig.to_str().unwrap(), out.to_str().unwrap());
@@ -620,6 +631,7 @@ fn record_refuses_unknown_lidars_and_dead_ports() {
 
 #[test]
 fn a_lidar_that_stays_away_does_not_hold_up_the_end_of_a_recording() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("log-away");
     let (_emus, mut links) = emulators("away");
     // lidar_high's device hangs up after 0.5 s and stays away for 30 s.
@@ -669,6 +681,7 @@ fn chunk_record(uncompressed_size: u64, compression: &str, payload: &[u8]) -> Ve
 
 #[test]
 fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
+    let _exclusive = crate::common::cpu_exclusive();
     // Found by fuzzing: a chunk header claiming exabytes made the reader allocate them.
     let dir = tempdir("log-liars");
     let good = dir.join("good.mcap");

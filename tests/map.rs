@@ -48,6 +48,7 @@ fn s(p: &Path) -> &str {
 
 #[test]
 fn a_short_drive_maps_every_object_once_against_the_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (log, rig) = drive();
     let out = tempdir("map-out");
     let v = map_json(&[
@@ -145,6 +146,7 @@ fn read_ply(path: &Path) -> (Vec<String>, usize, Vec<u8>) {
 
 #[test]
 fn the_map_files_read_back() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (log, rig) = drive();
     let out = tempdir("map-files");
     let v = map_json(&[
@@ -233,6 +235,7 @@ fn the_map_files_read_back() {
 
 #[test]
 fn a_ros1_bag_with_the_same_topics_maps_the_same() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (log, rig) = drive();
     let dir = tempdir("map-bag");
     let bag_path = dir.join("drive.bag");
@@ -298,6 +301,7 @@ fn a_ros1_bag_with_the_same_topics_maps_the_same() {
 
 #[test]
 fn a_log_cut_short_maps_what_it_holds() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (log, rig) = drive();
     let dir = tempdir("map-cut");
     let bytes = std::fs::read(log).unwrap();
@@ -337,6 +341,7 @@ fn a_log_cut_short_maps_what_it_holds() {
 
 #[test]
 fn a_log_without_the_needed_topics_says_which_it_has() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (_, rig) = drive();
     let dir = tempdir("map-topics");
     let log = dir.join("odom-only.mcap");
@@ -374,6 +379,7 @@ fn a_log_without_the_needed_topics_says_which_it_has() {
 
 #[test]
 fn a_rig_without_calibration_is_refused() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (log, _) = drive();
     let dir = tempdir("map-uncalibrated");
     let rig = dir.join("rig.toml");
@@ -396,6 +402,7 @@ fn a_rig_without_calibration_is_refused() {
 
 #[test]
 fn the_demo_calibrates_drives_and_maps() {
+    let _exclusive = crate::common::cpu_exclusive();
     let out = tempdir("map-demo");
     let v = map_json(&[
         "demo",
