@@ -37,6 +37,7 @@ fn write_session(name: &str, poses: usize, seed: u64) -> PathBuf {
 
 #[test]
 fn missing_data_directory_and_rig_are_named() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (ok, _, err) = lidarcam(&[
         "calibrate",
         "vboard",
@@ -65,6 +66,7 @@ fn missing_data_directory_and_rig_are_named() {
 
 #[test]
 fn rig_with_a_wrong_key_is_refused_with_key_and_line() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("badrig");
     let text =
         std::fs::read_to_string(rig_path())
@@ -90,6 +92,7 @@ fn rig_with_a_wrong_key_is_refused_with_key_and_line() {
 
 #[test]
 fn unreadable_files_in_a_session_are_named() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = write_session("broken-files", 4, 21);
     std::fs::write(
         dir.join("pose_001/lidar_high.json"),
@@ -115,6 +118,7 @@ fn unreadable_files_in_a_session_are_named() {
 
 #[test]
 fn too_few_poses_is_a_clear_error() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = write_session("too-few", 3, 22);
     let (ok, _, err) = calibrate_cli(&dir, &[]);
     assert!(!ok);
@@ -127,6 +131,7 @@ fn too_few_poses_is_a_clear_error() {
 
 #[test]
 fn board_missing_from_some_poses_is_reported_and_the_rest_calibrate() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = write_session("missing-board", 8, 23);
     // Pose 2's image shows no board (a grey picture), pose 5's low LiDAR saw nothing.
     let grey = image::RgbImage::from_pixel(640, 480, image::Rgb([128, 128, 128]));
@@ -205,6 +210,7 @@ fn board_missing_from_some_poses_is_reported_and_the_rest_calibrate() {
 
 #[test]
 fn nearly_collinear_poses_are_refused() {
+    let _exclusive = crate::common::cpu_exclusive();
     use lidarcam::calib::vboard::{
         CalibError, PoseObservation, VBoardCalibrationConfig, calibrate_lidar,
     };
@@ -251,6 +257,7 @@ fn nearly_collinear_poses_are_refused() {
 
 #[test]
 fn sim_and_calibrate_commands_round_trip() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("cli");
     let data = dir.join("session");
     let (ok, _, err) = lidarcam(&[

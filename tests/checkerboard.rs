@@ -64,6 +64,7 @@ fn placed(
 
 #[test]
 fn camera_corners_match_the_truth_to_a_tenth_of_a_pixel() {
+    let _exclusive = crate::common::cpu_exclusive();
     for seed in [1, 2] {
         let s = shot(Lidar3dModel::Avia, seed, false, false);
         let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
@@ -130,6 +131,7 @@ fn check_partial_board(s: &CheckerboardShot, tolerance_px: f64, allowed_missing:
 
 #[test]
 fn occluded_board_gives_every_visible_corner_and_invents_none() {
+    let _exclusive = crate::common::cpu_exclusive();
     check_partial_board(
         &shot(Lidar3dModel::Avia, 3, true, false),
         1.0,
@@ -140,6 +142,7 @@ fn occluded_board_gives_every_visible_corner_and_invents_none() {
 
 #[test]
 fn intensity_image_corners_match_the_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     for seed in [1, 2] {
         let s = shot(Lidar3dModel::Avia, seed, false, false);
         let proj = Lidar3dModel::Avia.default_projection();
@@ -214,6 +217,7 @@ fn calibrate_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn single_shot_calibration_meets_the_targets_against_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     for seed in [1, 2] {
         let s = shot(Lidar3dModel::Avia, seed, false, false);
         let dir = shot_dir(&format!("e2e-{seed}"), &s);
@@ -245,6 +249,7 @@ fn single_shot_calibration_meets_the_targets_against_truth() {
 
 #[test]
 fn occluded_and_border_shots_still_calibrate() {
+    let _exclusive = crate::common::cpu_exclusive();
     for (name, occluded, at_border, seed) in [("occ", true, false, 3), ("border", false, true, 4)] {
         let s = shot(Lidar3dModel::Avia, seed, occluded, at_border);
         let dir = shot_dir(name, &s);
@@ -260,6 +265,7 @@ fn occluded_and_border_shots_still_calibrate() {
 
 #[test]
 fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = std::env::temp_dir().join(format!("lidarcam-intr-{}", std::process::id()));
     let (ok, _, err) = lidarcam(&[
         "sim",
@@ -301,6 +307,7 @@ fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
 
 #[test]
 fn bad_checkerboard_input_is_refused_clearly() {
+    let _exclusive = crate::common::cpu_exclusive();
     let s = shot(Lidar3dModel::Avia, 1, false, false);
     let dir = shot_dir("bad", &s);
     let rig = dir.join("rig.toml");
@@ -352,6 +359,7 @@ fn bad_checkerboard_input_is_refused_clearly() {
 
 #[test]
 fn compare_reports_every_method_with_its_fields() {
+    let _exclusive = crate::common::cpu_exclusive();
     let (ok, out, err) = lidarcam(&["compare", "--seed", "2", "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
@@ -380,6 +388,7 @@ fn compare_reports_every_method_with_its_fields() {
 
 #[test]
 fn camera_border_board_gives_true_corners_only() {
+    let _exclusive = crate::common::cpu_exclusive();
     // Corners within a few pixels of the image edge may be missed (their squares are cut).
     check_partial_board(
         &shot(Lidar3dModel::Avia, 4, false, true),
@@ -391,6 +400,7 @@ fn camera_border_board_gives_true_corners_only() {
 
 #[test]
 fn several_shots_calibrate_jointly_and_frames_merge() {
+    let _exclusive = crate::common::cpu_exclusive();
     let mut dirs = Vec::new();
     for k in 0..3 {
         let mut config = CheckerboardSimConfig::new(Lidar3dModel::Avia, 11);

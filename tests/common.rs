@@ -45,9 +45,10 @@ pub fn link_path(name: &str) -> std::path::PathBuf {
     std::env::temp_dir().join(format!("lidarcam-{}-{name}", std::process::id()))
 }
 
-/// Held by tests that time a device over a pseudo-terminal and by tests that load both cores
-/// for seconds (a drive's simulation and map), so that the one never runs beside the other: a
-/// starved emulator loses bytes the way a faulty line does, which the device tests count.
+/// Held by every integration test, so that they run one at a time: the device tests time an
+/// emulator over a pseudo-terminal, and a starved emulator loses bytes the way a faulty line
+/// does, which they count; the heavy tests (simulation, calibration, mapping) use both cores
+/// on their own anyway.
 pub fn cpu_exclusive() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())

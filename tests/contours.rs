@@ -39,6 +39,7 @@ fn tolerant_pr(pred: &GrayImage, truth: &GrayImage, r: i32) -> (f64, f64) {
 
 #[test]
 fn labels_are_exact_outlines_of_the_instance_masks() {
+    let _exclusive = crate::common::cpu_exclusive();
     for index in 0..6 {
         let s = render_contour_sample(7, index);
         assert_eq!(s.image.dimensions(), (SIZE, SIZE));
@@ -84,6 +85,7 @@ fn labels_are_exact_outlines_of_the_instance_masks() {
 
 #[test]
 fn the_paper_pipeline_recovers_most_outlines() {
+    let _exclusive = crate::common::cpu_exclusive();
     // Median over views: the pipeline is a labelling aid, not the detector.
     let mut f = Vec::new();
     for index in 0..12 {
@@ -104,6 +106,7 @@ fn the_paper_pipeline_recovers_most_outlines() {
 
 #[test]
 fn sim_contours_and_contour_label_commands() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("contours-cli");
     let (ok, out, err) = lidarcam(&[
         "sim",
@@ -167,6 +170,7 @@ mod detector {
 
     #[test]
     fn bad_models_are_refused_clearly() {
+        let _exclusive = crate::common::cpu_exclusive();
         let missing = Path::new("/nonexistent/contour.onnx");
         match ContourDetector::load(missing) {
             Err(ContourError::Model { message, .. }) => assert!(message.contains("no such file")),
@@ -199,6 +203,7 @@ mod detector {
 
     #[test]
     fn the_shipped_model_finds_outlines_on_fresh_views() {
+        let _exclusive = crate::common::cpu_exclusive();
         // A seed training never saw (training used 100, validation 200).
         let dir = tempdir("contour-fresh");
         write_contour_dataset(&dir, 24, 9001).unwrap();
@@ -220,6 +225,7 @@ mod detector {
 
     #[test]
     fn any_image_size_maps_back_to_its_pixels() {
+        let _exclusive = crate::common::cpu_exclusive();
         let detector = ContourDetector::load(&default_model_path()).unwrap();
         let s = render_contour_sample(9002, 0);
         let wide =
@@ -248,6 +254,7 @@ mod detector {
 
 #[test]
 fn contour_detect_and_eval_commands_print_their_fields() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("contour-cli-detect");
     write_contour_dataset(&dir, 3, 9003).unwrap();
     let overlay = dir.join("overlay.png");

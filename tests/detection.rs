@@ -7,6 +7,7 @@ use crate::common;
 
 #[test]
 fn scan_detection_finds_apex_and_ends_near_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     let s = common::session(6, 11);
     let board = common::rig().vboard.unwrap();
     let mut apex_err = Vec::new();
@@ -43,6 +44,7 @@ fn scan_detection_finds_apex_and_ends_near_truth() {
 
 #[test]
 fn image_detection_finds_corners_near_truth() {
+    let _exclusive = crate::common::cpu_exclusive();
     use lidarcam::vboard::Wing;
     use lidarcam::vboard::image::{ImageDetectorConfig, detect_in_image};
     let s = common::session(6, 11);

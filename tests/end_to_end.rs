@@ -32,6 +32,7 @@ pub fn tempdir(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn five_seeds_meet_the_accuracy_targets() {
+    let _exclusive = crate::common::cpu_exclusive();
     let reports: Vec<VBoardReport> = (1..=5).map(calibrate).collect();
     for name in ["lidar_low", "lidar_high"] {
         let per: Vec<_> = reports
