@@ -202,7 +202,6 @@ pub fn build_map(
         frames_failed: 0,
         contours: 0,
         contours_unplaced: 0,
-        virtual_points: 0,
         odom_from_topic: false,
     };
     let mut frames_out: Vec<PairedFrame> = Vec::new();
@@ -413,7 +412,6 @@ struct State {
     frames_failed: u64,
     contours: u64,
     contours_unplaced: u64,
-    virtual_points: usize,
     odom_from_topic: bool,
 }
 
@@ -605,7 +603,6 @@ impl State {
             .collect();
         self.tracker.observe_frame(&observations);
         for o in &result.objects {
-            self.virtual_points += o.virtual_points.len();
             for p in &o.virtual_points {
                 self.voxels.insert(p);
             }

@@ -354,15 +354,11 @@ fn segment(points: &mut [PlacedPoint], rays: usize) -> usize {
     s + 1
 }
 
-/// One object of one frame: the observation, its LiDAR footprint points and virtual points.
+/// One object of one frame: the observation, its footprint and virtual points.
 #[derive(Debug, Clone)]
 pub struct FrameObject {
     pub observation: ObjectObservation,
     pub footprint: Footprint,
-    /// The footprint's LiDAR points (lowest LiDAR that hit the object), world frame, with
-    /// that LiDAR's index.
-    pub footprint_points: Vec<[f64; 2]>,
-    pub footprint_lidar: usize,
     pub virtual_points: Vec<MapPoint>,
     /// Index of the contour in the frame's detection.
     pub contour: usize,
@@ -905,8 +901,6 @@ pub fn process_frame(
                     rgb: rgb_sum.map(|s| (s / n) as u8),
                 },
                 footprint,
-                footprint_points: low_pts.iter().map(to_world).collect(),
-                footprint_lidar: low,
                 virtual_points,
                 contour: ci,
             });

@@ -10,7 +10,7 @@ use nalgebra::{Point2, Point3, Vector2};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::PinholeCamera;
-use crate::geometry::Pose3;
+use crate::geometry::{Pose3, median};
 use crate::map::MapObject;
 use crate::map::pairing::OdomSample;
 use crate::sim::drive::{ObjectKind, SimObject};
@@ -77,19 +77,6 @@ pub struct TruthEvaluation {
     pub height_error_objects: usize,
     pub height_ray_error_objects: usize,
     pub per_object: Vec<ObjectError>,
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
 
 /// Whether the camera at the true pose saw the object's centre (at half its height).
@@ -210,12 +197,12 @@ pub fn evaluate(
         objects_invented: (0..objects.len())
             .filter(|&mi| !near_some_truth[mi])
             .count(),
-        position_error_cm: median(collect(&|e| e.position_error_cm)),
-        position_error_world_cm: median(collect(&|e| e.position_error_world_cm)),
+        position_error_cm: median(&collect(&|e| e.position_error_cm)),
+        position_error_world_cm: median(&collect(&|e| e.position_error_world_cm)),
         height_error_objects: heights.len(),
         height_ray_error_objects: ray_heights.len(),
-        height_error_pct: median(heights),
-        height_ray_error_pct: median(ray_heights),
+        height_error_pct: median(&heights),
+        height_ray_error_pct: median(&ray_heights),
         per_object,
     }
 }
