@@ -88,6 +88,12 @@ pub struct BaseSpec {
     /// Encoder ticks per metre of wheel travel.
     #[serde(deserialize_with = "positive")]
     pub ticks_per_metre: f64,
+    /// Serial port of the base, such as `/dev/kobuki` (the udev rule's symlink).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub port: Option<String>,
+    /// Where the odometry's heading comes from: `gyro` (default, as kobuki_node) or `encoders`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading: Option<crate::kobuki::odometry::HeadingSource>,
 }
 
 /// A 2D LiDAR on the rig.

@@ -5,17 +5,18 @@
 //!
 //! The emulator runs on its own thread; [`spawn`] returns once the link exists.
 
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serialport::{SerialPort, TTYPort};
 
+pub use crate::devices::pty::Faults;
+use crate::devices::pty::{Pty, write_all};
 use crate::geometry::Pose3;
 use crate::lidar2d::{LidarModel, ModelSpec};
 use crate::rplidar::encode::{encode_dense_capsule, encode_express_capsule, encode_node};
@@ -24,22 +25,6 @@ use crate::rplidar::protocol::{
 };
 use crate::sim::Scene;
 use crate::sim::lidar::simulate_scan;
-
-/// Faults to inject, for tests of the driver's resilience.
-#[derive(Debug, Clone, Default)]
-pub struct Faults {
-    /// Probability per written piece of scan data that a burst of 1-16 junk bytes goes first.
-    pub junk_rate: f64,
-    /// Probability that any one byte of scan data is dropped.
-    pub drop_rate: f64,
-    /// Every this many seconds of scanning, send nothing for `stall_for_s`.
-    pub stall_every_s: Option<f64>,
-    pub stall_for_s: f64,
-    /// Every this many seconds, close the pseudo-terminal and remove the link; recreate both
-    /// after `down_for_s`.
-    pub hangup_every_s: Option<f64>,
-    pub down_for_s: f64,
-}
 
 /// One scan mode the emulator offers.
 #[derive(Debug, Clone)]
@@ -177,7 +162,7 @@ fn identity(model: LidarModel, spec: &ModelSpec) -> (u8, (u8, u8), u8, Vec<Emula
 pub fn spawn(config: EmulatorConfig) -> std::io::Result<EmulatorHandle> {
     let stop = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(Mutex::new(EmulatorStats::default()));
-    let pty = Pty::open(&config.link)?;
+    let pty = Pty::open(&config.link, Duration::from_millis(5))?;
     let link = config.link.clone();
     let thread = {
         let stop = stop.clone();
@@ -195,39 +180,6 @@ pub fn spawn(config: EmulatorConfig) -> std::io::Result<EmulatorHandle> {
         stats,
         link,
     })
-}
-
-/// A pseudo-terminal with a symlink to its slave side. The emulator keeps its own slave handle
-/// open so the master does not see a hang-up before a client connects.
-struct Pty {
-    master: TTYPort,
-    _slave: TTYPort,
-    link: PathBuf,
-}
-
-impl Pty {
-    fn open(link: &Path) -> std::io::Result<Pty> {
-        let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
-        master
-            .set_timeout(Duration::from_millis(5))
-            .map_err(std::io::Error::other)?;
-        let name = slave
-            .name()
-            .ok_or_else(|| std::io::Error::other("pseudo-terminal without a name"))?;
-        let _ = std::fs::remove_file(link);
-        std::os::unix::fs::symlink(&name, link)?;
-        Ok(Pty {
-            master,
-            _slave: slave,
-            link: link.to_path_buf(),
-        })
-    }
-}
-
-impl Drop for Pty {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.link);
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -321,7 +273,7 @@ impl Emulator {
                 while Instant::now() < back && !stop.load(Ordering::SeqCst) {
                     std::thread::sleep(Duration::from_millis(10));
                 }
-                match Pty::open(&self.config.link) {
+                match Pty::open(&self.config.link, Duration::from_millis(5)) {
                     Ok(p) => pty = Some(p),
                     Err(e) => {
                         ::log::error!(
@@ -595,50 +547,13 @@ impl Emulator {
     }
 
     fn apply_faults(&mut self, bytes: Vec<u8>) -> Vec<u8> {
-        let f = &self.config.faults;
-        if f.junk_rate <= 0.0 && f.drop_rate <= 0.0 {
-            return bytes;
+        let (out, counts) = self.config.faults.corrupt(bytes, &mut self.rng);
+        if counts.junk_bytes + counts.dropped_bytes > 0 {
+            self.with_stats(|s| {
+                s.junk_bytes += counts.junk_bytes;
+                s.dropped_bytes += counts.dropped_bytes;
+            });
         }
-        let (junk_rate, drop_rate) = (f.junk_rate, f.drop_rate);
-        let mut out = Vec::with_capacity(bytes.len() + 16);
-        let mut junk = 0u64;
-        if self.rng.random::<f64>() < junk_rate {
-            let at = self.rng.random_range(0..=bytes.len());
-            out.extend_from_slice(&bytes[..at]);
-            let n = self.rng.random_range(1..=16);
-            for _ in 0..n {
-                out.push(self.rng.random());
-            }
-            junk = n as u64;
-            out.extend_from_slice(&bytes[at..]);
-        } else {
-            out = bytes;
-        }
-        let mut dropped = 0u64;
-        if drop_rate > 0.0 {
-            let before = out.len();
-            let rng = &mut self.rng;
-            out.retain(|_| rng.random::<f64>() >= drop_rate);
-            dropped = (before - out.len()) as u64;
-        }
-        self.with_stats(|s| {
-            s.junk_bytes += junk;
-            s.dropped_bytes += dropped;
-        });
         out
     }
-}
-
-/// Writes everything, giving up (the data is lost, as on a real line nobody reads) after a
-/// few timeouts.
-fn write_all(port: &mut TTYPort, mut bytes: &[u8]) -> std::io::Result<()> {
-    let mut timeouts = 0;
-    while !bytes.is_empty() {
-        match port.write(bytes) {
-            Ok(n) => bytes = &bytes[n..],
-            Err(e) if e.kind() == std::io::ErrorKind::TimedOut && timeouts < 20 => timeouts += 1,
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(())
 }

@@ -32,6 +32,8 @@ const HUNT_CONTINUITY_BYTES: u64 = 256;
 const START_FLAG_WINDOW_Q6: u32 = 10 * 64;
 /// Largest start-angle difference accepted between consecutive capsules.
 const MAX_CAPSULE_STEP_Q6: u32 = 45 * 64;
+/// Capsules lost in a row across which a pending capsule's span is still inferred.
+const MAX_LOST_CAPSULES: u32 = 4;
 
 /// One measurement in the device's own terms: clockwise degrees, millimetres, quality.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -122,6 +124,8 @@ pub struct ResponseDecoder {
     last_node_q6: Option<u32>,
     last_sample_q6: Option<u32>,
     pending_capsule: Option<PendingCapsule>,
+    /// The span of the last capsule decoded from its successor (Q6 degrees).
+    capsule_step_q6: Option<u32>,
     /// Whether the current run of skipped bytes has been counted as a resync already.
     hunting: bool,
     /// Bytes skipped since the last good record.
@@ -147,6 +151,7 @@ impl ResponseDecoder {
             last_node_q6: None,
             last_sample_q6: None,
             pending_capsule: None,
+            capsule_step_q6: None,
             hunting: false,
             hunt_skipped: 0,
             accept_commands: false,
@@ -284,9 +289,10 @@ impl ResponseDecoder {
                             continue;
                         }
                         if locked {
-                            // A record boundary was trusted and the record is bad.
+                            // A record boundary was trusted and the record is bad. The capsule
+                            // before it stays pending: the next good one gives its angles (see
+                            // `capsule_step`).
                             self.stats.checksum_errors += 1;
-                            self.pending_capsule = None;
                             self.set_locked(false);
                         }
                         match self.try_descriptor_or_command(pos, samples.len(), events) {
@@ -332,6 +338,7 @@ impl ResponseDecoder {
             self.regained();
             let offset = self.buf_offset + pos as u64;
             self.pending_capsule = None;
+            self.capsule_step_q6 = None;
             self.last_node_q6 = None;
             self.last_sample_q6 = None;
             match d.mode {
@@ -496,9 +503,7 @@ impl ResponseDecoder {
         }
         if let Some(prev) = self.pending_capsule.take() {
             let diff = forward_q6(prev.start_q6, start_q6);
-            if diff == 0 || diff > MAX_CAPSULE_STEP_Q6 {
-                self.stats.implausible_records += 1;
-            } else {
+            if let Some(diff) = self.capsule_step(diff) {
                 let before = samples.len();
                 if data_type == ans::CAPSULED {
                     decode_express(&prev.record, prev.start_q6, diff, samples);
@@ -507,12 +512,40 @@ impl ResponseDecoder {
                 }
                 self.mark_wraps(&mut samples[before..]);
                 self.stats.samples += (samples.len() - before) as u64;
+            } else {
+                self.stats.implausible_records += 1;
             }
         }
         self.pending_capsule = Some(PendingCapsule {
             start_q6,
             record: rec,
         });
+    }
+
+    /// The angle a pending capsule spans, from the forward angle `diff` to the next good
+    /// capsule's start. Normally that is `diff` itself. When capsules were lost between the two
+    /// (a dropped byte breaks one capsule's checksum; junk may break another), `diff` is a whole
+    /// number of steps of the last good pair, and one step is the pending capsule's span. The
+    /// SDK drops the pending capsule then, which loses two capsules to every fault; the motor
+    /// turns at a steady rate over the few milliseconds of a gap, so its samples are kept.
+    fn capsule_step(&mut self, diff: u32) -> Option<u32> {
+        if diff == 0 {
+            return None;
+        }
+        let last = self.capsule_step_q6;
+        let single = diff <= MAX_CAPSULE_STEP_Q6 && last.is_none_or(|l| 2 * diff < 3 * l);
+        if single {
+            self.capsule_step_q6 = Some(diff);
+            return Some(diff);
+        }
+        let l = last? as f64;
+        let k = (diff as f64 / l).round();
+        if (2.0..=MAX_LOST_CAPSULES as f64 + 1.0).contains(&k)
+            && (diff as f64 - k * l).abs() <= l / 4.0
+        {
+            return Some((diff as f64 / k).round() as u32);
+        }
+        None
     }
 
     /// Capsule samples carry no start flag: set it where the angle wraps past 360 degrees.
@@ -816,7 +849,45 @@ mod tests {
     }
 
     #[test]
-    fn a_capsule_with_a_bad_checksum_is_dropped_and_decoding_resumes() {
+    fn junk_between_capsules_and_a_lost_byte_cost_only_the_broken_capsule() {
+        let mut bytes = Descriptor::looping(ans::CAPSULED, 84).encode().to_vec();
+        let d: [(u16, u8); 32] = std::array::from_fn(|i| (1000 + i as u16, 0));
+        // Capsules every 8 degrees; junk before capsule 4, a byte lost from capsule 6, and
+        // capsules 9 and 10 both broken.
+        for k in 0..14u16 {
+            let mut cap = encode_express_capsule(k * 8 * 64, false, &d).to_vec();
+            if k == 4 {
+                bytes.extend([0xA5, 0x13, 0x77, 0x5A, 0x00]);
+            }
+            if k == 6 {
+                cap.remove(40);
+            }
+            if k == 9 || k == 10 {
+                cap[50] ^= 0x11;
+            }
+            bytes.extend(cap);
+        }
+        let (s, _, stats) = decode_all(&bytes);
+        // 14 capsules less the three broken, and the last waits for its successor.
+        assert_eq!(s.len(), 32 * 10, "{stats:?}");
+        assert!(stats.checksum_errors >= 3, "{stats:?}");
+        // Every sample sits where its capsule put it: capsule k covers [8k, 8k + 8) degrees.
+        let mut per_capsule = [0usize; 14];
+        for x in &s {
+            per_capsule[(x.angle_deg / 8.0).floor() as usize] += 1;
+        }
+        assert_eq!(
+            per_capsule,
+            [32, 32, 32, 32, 32, 32, 0, 32, 32, 0, 0, 32, 32, 0]
+        );
+        assert!(
+            s.iter()
+                .all(|x| x.distance_mm >= 1000.0 && x.distance_mm < 1032.0)
+        );
+    }
+
+    #[test]
+    fn a_capsule_with_a_bad_checksum_is_dropped_and_its_predecessor_kept() {
         let mut bytes = Descriptor::looping(ans::DENSE_CAPSULED, 84)
             .encode()
             .to_vec();
@@ -830,9 +901,10 @@ mod tests {
         }
         let (s, _, stats) = decode_all(&bytes);
         assert_eq!(stats.checksum_errors, 1);
-        // 9 good capsules; capsule 3 loses its successor, capsule 9 waits for one.
-        assert_eq!(s.len(), 40 * 7);
-        // Capsule k spans 10 degrees; the dropped pair leaves one 30-degree gap.
+        // 9 good capsules; capsule 3 spans half the way to capsule 5, capsule 9 waits for its
+        // successor.
+        assert_eq!(s.len(), 40 * 8);
+        // Capsule k spans 10 degrees; the dropped one leaves one 10-degree gap.
         let steps: Vec<f32> = s
             .windows(2)
             .map(|w| (w[1].angle_deg - w[0].angle_deg).rem_euclid(360.0))
@@ -841,7 +913,7 @@ mod tests {
         assert!(
             steps
                 .iter()
-                .all(|&x| (x - 0.25).abs() < 0.02 || (x - 20.25).abs() < 0.02)
+                .all(|&x| (x - 0.25).abs() < 0.02 || (x - 10.25).abs() < 0.02)
         );
         assert!(
             s.iter()

@@ -10,7 +10,8 @@
 //! - [`lidar`]: RPLiDAR scans (angular step, rate, range noise, dropouts, jitter);
 //! - [`vboard`]: whole V-board calibration sessions with their truth;
 //! - [`drive`]: a drive past known objects, written as an MCAP log with its truth;
-//! - [`contours`]: views with exact contour labels and instance masks, for the contour detector.
+//! - [`contours`]: views with exact contour labels and instance masks, for the contour detector;
+//! - [`live`]: the robot track that live emulators of one world share.
 
 pub mod camera;
 pub mod checkerboard;
@@ -18,6 +19,7 @@ pub mod contours;
 pub mod drive;
 pub mod lidar;
 pub mod lidar3d;
+pub mod live;
 pub mod scene;
 pub mod vboard;
 
