@@ -64,6 +64,11 @@ enum Command {
         #[command(subcommand)]
         what: cli::lidar::LidarCommand,
     },
+    /// The Kobuki base: information, odometry, an emulator.
+    Kobuki {
+        #[command(subcommand)]
+        what: cli::kobuki::KobukiCommand,
+    },
     /// Record every LiDAR of a rig (and its camera, from an image folder) into an MCAP log.
     Record {
         #[arg(long)]
@@ -278,6 +283,7 @@ fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Lidar { what } => cli::lidar::run(what)?,
+        Command::Kobuki { what } => cli::kobuki::run(what)?,
         Command::Map(args) => cli::map::run(args)?,
         Command::Record {
             rig,

@@ -9,5 +9,6 @@ mod contours;
 mod detection;
 mod devices;
 mod end_to_end;
+mod kobuki;
 mod logs;
 mod map;

@@ -73,25 +73,55 @@ pub enum LidarCommand {
         /// Stop after this many seconds (default: until Ctrl-C).
         #[arg(long)]
         duration: Option<f64>,
-        /// Probability per written piece of scan data of a junk burst.
-        #[arg(long, default_value_t = 0.0)]
-        junk_rate: f64,
-        /// Probability that any byte of scan data is dropped.
-        #[arg(long, default_value_t = 0.0)]
-        drop_rate: f64,
-        /// Stall (send nothing) every S seconds of scanning...
-        #[arg(long)]
-        stall_every: Option<f64>,
-        /// ...for this long.
-        #[arg(long, default_value_t = 3.0)]
-        stall_for: f64,
-        /// Hang up every S seconds (the link disappears)...
-        #[arg(long)]
-        hangup_every: Option<f64>,
-        /// ...and come back after this long.
-        #[arg(long, default_value_t = 1.0)]
-        down_for: f64,
+        #[command(flatten)]
+        faults: FaultArgs,
     },
+}
+
+/// Faults an emulator injects (the same for every device).
+#[derive(clap::Args, Debug, Clone)]
+pub struct FaultArgs {
+    /// Probability per written piece of data of a junk burst.
+    #[arg(long, default_value_t = 0.0)]
+    pub junk_rate: f64,
+    /// Probability that any byte of data is dropped.
+    #[arg(long, default_value_t = 0.0)]
+    pub drop_rate: f64,
+    /// Stall (send nothing) every S seconds of streaming...
+    #[arg(long)]
+    pub stall_every: Option<f64>,
+    /// ...for this long.
+    #[arg(long, default_value_t = 3.0)]
+    pub stall_for: f64,
+    /// Hang up every S seconds (the link disappears)...
+    #[arg(long)]
+    pub hangup_every: Option<f64>,
+    /// ...and come back after this long.
+    #[arg(long, default_value_t = 1.0)]
+    pub down_for: f64,
+}
+
+impl FaultArgs {
+    pub fn faults(&self) -> Faults {
+        Faults {
+            junk_rate: self.junk_rate,
+            drop_rate: self.drop_rate,
+            stall_every_s: self.stall_every,
+            stall_for_s: self.stall_for,
+            hangup_every_s: self.hangup_every,
+            down_for_s: self.down_for,
+        }
+    }
+}
+
+/// Waits until Ctrl-C or `duration` seconds.
+pub fn wait_for(duration: Option<f64>) {
+    let stop = interrupted();
+    let start = Instant::now();
+    while !stop.load(Ordering::SeqCst) && duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
+    {
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 pub fn parse_serial(s: &str) -> Result<[u8; 16]> {
@@ -275,12 +305,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             serial,
             seed,
             duration,
-            junk_rate,
-            drop_rate,
-            stall_every,
-            stall_for,
-            hangup_every,
-            down_for,
+            faults,
         } => {
             let mut config = EmulatorConfig::new(&link, model);
             if let (Some(rig), Some(name)) = (rig, lidar) {
@@ -297,15 +322,8 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                 config.serial = parse_serial(&s)?;
             }
             config.seed = seed;
-            config.faults = Faults {
-                junk_rate,
-                drop_rate,
-                stall_every_s: stall_every,
-                stall_for_s: stall_for,
-                hangup_every_s: hangup_every,
-                down_for_s: down_for,
-            };
-            let stop = interrupted();
+            config.faults = faults.faults();
+            interrupted();
             let handle = rplidar_emulator::spawn(config)
                 .with_context(|| format!("creating the pseudo-terminal at {}", link.display()))?;
             eprintln!(
@@ -313,12 +331,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                 model.name(),
                 link.display()
             );
-            let start = Instant::now();
-            while !stop.load(Ordering::SeqCst)
-                && duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
-            {
-                std::thread::sleep(Duration::from_millis(50));
-            }
+            wait_for(duration);
             let stats = handle.stop();
             eprintln!(
                 "served {} requests, sent {} samples in {} revolutions, {} junk bytes, {} dropped, {} hang-ups",

@@ -2,6 +2,7 @@
 
 pub mod checkerboard;
 pub mod contour;
+pub mod kobuki;
 pub mod lidar;
 pub mod log;
 pub mod map;

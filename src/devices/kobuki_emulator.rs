@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -70,6 +70,10 @@ pub struct KobukiEmulatorConfig {
     pub faults: Faults,
     /// The world's robot track; a new one at the origin when `None`.
     pub track: Option<RobotTrack>,
+    /// Simulated time runs this many times faster than the wall clock (frames, wheels and the
+    /// firmware clock alike), for tests of long paths. Only for a base alone: the track's
+    /// readers keep the wall clock.
+    pub time_scale: f64,
 }
 
 impl KobukiEmulatorConfig {
@@ -93,6 +97,7 @@ impl KobukiEmulatorConfig {
             seed: 1,
             faults: Faults::default(),
             track: None,
+            time_scale: 1.0,
         }
     }
 }
@@ -165,7 +170,7 @@ impl Drop for KobukiEmulatorHandle {
 pub fn spawn(config: KobukiEmulatorConfig) -> std::io::Result<KobukiEmulatorHandle> {
     let stop = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(Mutex::new(KobukiEmulatorStats::default()));
-    let pty = Pty::open(&config.link, Duration::from_millis(2))?;
+    let pty = Pty::open(&config.link, Duration::from_millis(1))?;
     let link = config.link.clone();
     let track = config
         .track
@@ -219,6 +224,7 @@ impl Base {
         stats: Arc<Mutex<KobukiEmulatorStats>>,
     ) -> Self {
         let start = track.latest();
+        let sim_t = track.now_s() * config.time_scale;
         Base {
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             config,
@@ -230,7 +236,7 @@ impl Base {
             wheel_travel: (1.3, 4.7),
             pose: (start.x_m, start.y_m, start.yaw_rad),
             yaw_rate: 0.0,
-            sim_t: track.now_s(),
+            sim_t,
             track,
             owed: Vec::new(),
             gains: ControllerGains {
@@ -252,7 +258,7 @@ impl Base {
 
     fn run(&mut self, first: Pty, stop: &AtomicBool) {
         let mut pty = Some(first);
-        let started = Instant::now();
+        let started = self.sim_t;
         let faults = self.config.faults.clone();
         let mut next_hangup = faults.hangup_every_s;
         let mut next_stall = faults.stall_every_s;
@@ -260,11 +266,15 @@ impl Base {
         let mut down_until = f64::NEG_INFINITY;
         let period = 1.0 / self.config.feedback_hz;
         let mut next_frame = self.sim_t;
+        // Faults are timed in simulated seconds too.
+        let clock = |base: &Base| base.track.now_s() * base.config.time_scale;
         let mut buf = [0u8; 256];
         while !stop.load(Ordering::SeqCst) {
-            let now = self.track.now_s();
-            self.advance(now);
-            let elapsed = started.elapsed().as_secs_f64();
+            let now = self.track.now_s() * self.config.time_scale;
+            // The wheels up to the next frame's time first, so that the frame's counters and
+            // its timestamp agree (the firmware samples its counters on its 20 ms tick).
+            self.advance(now.min(next_frame));
+            let elapsed = clock(self) - started;
             if let Some(at) = next_hangup
                 && elapsed >= at
             {
@@ -282,7 +292,7 @@ impl Base {
                     std::thread::sleep(Duration::from_millis(2));
                     continue;
                 }
-                match Pty::open(&self.config.link, Duration::from_millis(2)) {
+                match Pty::open(&self.config.link, Duration::from_millis(1)) {
                     Ok(p) => pty = Some(p),
                     Err(e) => {
                         ::log::error!(
@@ -294,7 +304,7 @@ impl Base {
                 }
             }
             let Some(p) = pty.as_mut() else { return };
-            // Commands from the host (the read waits up to 2 ms: the loop's pace).
+            // Commands from the host (the read waits up to 1 ms: the loop's pace).
             if let Ok(n) = p.master.read(&mut buf)
                 && n > 0
             {
@@ -316,10 +326,12 @@ impl Base {
             if now < next_frame {
                 continue;
             }
+            let frame_time = next_frame;
             next_frame += period;
-            if next_frame < now {
-                // Starved of CPU: skip the frames missed rather than bursting them.
-                next_frame = now + period;
+            while next_frame < now {
+                // Starved of CPU: skip the frames missed rather than bursting them, on the
+                // firmware's 20 ms grid.
+                next_frame += period;
             }
             if let Some(every) = next_stall
                 && elapsed >= every
@@ -328,7 +340,8 @@ impl Base {
                 stall_until = elapsed + faults.stall_for_s;
                 self.with_stats(|s| s.stalls += 1);
             }
-            let frame = self.feedback_frame(now);
+            let frame = self.feedback_frame(frame_time);
+            self.advance(now);
             if elapsed < stall_until {
                 continue; // a base that stopped answering: the frame is never sent
             }
@@ -442,7 +455,7 @@ impl Base {
         let normal = Normal::new(0.0, 1.0).expect("unit normal");
         let pwm = |v: f64| (v * 100.0 / 0.7).round().clamp(-100.0, 100.0) as i8;
         let basic = BasicSensorData {
-            timestamp_ms: ((t * 1000.0).floor() as i64).rem_euclid(65536) as u16,
+            timestamp_ms: ((t * 1000.0).round() as i64).rem_euclid(65536) as u16,
             left_encoder: ticks(self.wheel_travel.0),
             right_encoder: ticks(self.wheel_travel.1),
             left_pwm: pwm(self.speed.0),

@@ -87,7 +87,7 @@ pub struct OdomEstimate {
     pub pose_covariance: [f64; 9],
     /// Covariance of (v, w), row-major.
     pub twist_covariance: [f64; 4],
-    /// Path length so far (the wheels' mean travel, absolute), metres.
+    /// Path length of the base's centre so far (spins in place add nothing), metres.
     pub distance_m: f64,
 }
 
@@ -268,7 +268,7 @@ impl Odometry {
         self.x += ds * co;
         self.y += ds * s;
         self.yaw = wrap_pi(self.yaw + dyaw);
-        self.distance += 0.5 * (dl.abs() + dr.abs());
+        self.distance += ds.abs();
         self.time_s += dt;
         if dt > 0.0 {
             self.v = ds / dt;
@@ -370,7 +370,7 @@ mod tests {
                 x += ds * (th + dth / 2.0).cos();
                 y += ds * (th + dth / 2.0).sin();
                 th += dth;
-                dist += (sl.abs() + sr.abs()) / 2.0;
+                dist += ds.abs();
                 assert!((e.x_m - x).abs() < 1e-9 && (e.y_m - y).abs() < 1e-9);
                 assert!((e.yaw_rad - wrap_pi(th)).abs() < 1e-9);
                 assert!((e.v_m_s - ds / 0.02).abs() < 1e-9);

@@ -1,0 +1,226 @@
+//! `lidarcam kobuki ...`: talk to a Kobuki base, or emulate one.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use serde_json::json;
+
+use lidarcam::devices::kobuki::{Kobuki, KobukiConfig, KobukiError};
+use lidarcam::devices::kobuki_emulator::{self, KobukiEmulatorConfig};
+use lidarcam::kobuki::HeadingSource;
+
+use crate::cli::lidar::{FaultArgs, interrupted, wait_for};
+use crate::print_json;
+
+#[derive(Subcommand)]
+pub enum KobukiCommand {
+    /// Hardware and firmware versions, unique id, battery and charger.
+    Info {
+        #[arg(long)]
+        port: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Stream odometry poses (x, y, yaw in the odom frame, velocities), optionally driving.
+    Odom {
+        #[arg(long)]
+        port: String,
+        /// Stop after this many seconds (default: until Ctrl-C or --count).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Stop after this many poses.
+        #[arg(long)]
+        count: Option<usize>,
+        /// Drive at this linear velocity meanwhile, m/s (stopped at the end).
+        #[arg(long, default_value_t = 0.0)]
+        linear: f64,
+        /// ...and this angular velocity, rad/s.
+        #[arg(long, default_value_t = 0.0)]
+        angular: f64,
+        /// Heading from the gyro (default, as kobuki_node) or the encoders.
+        #[arg(long, value_parser = parse_heading, default_value = "gyro")]
+        heading: HeadingSource,
+        /// Print a line every N poses (50 Hz feedback: 10 prints 5 a second).
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        /// One JSON object at the end: every pose and the driver's counters.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Behave like a Kobuki on a pseudo-terminal linked at PATH: 50 Hz feedback, answers to
+    /// requests, simulated wheels that follow base-control commands.
+    Emulate {
+        #[arg(long)]
+        link: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Fraction of wheel travel the ground does not take.
+        #[arg(long, default_value_t = 0.0)]
+        slip: f64,
+        /// Relative noise of each wheel's speed.
+        #[arg(long, default_value_t = 0.01)]
+        wheel_noise: f64,
+        #[command(flatten)]
+        faults: FaultArgs,
+    },
+}
+
+fn parse_heading(s: &str) -> Result<HeadingSource, String> {
+    match s {
+        "gyro" => Ok(HeadingSource::Gyro),
+        "encoders" => Ok(HeadingSource::Encoders),
+        _ => Err(format!("`{s}`: expected gyro or encoders")),
+    }
+}
+
+pub fn run(cmd: KobukiCommand) -> Result<()> {
+    match cmd {
+        KobukiCommand::Info { port, json } => {
+            let mut base = Kobuki::connect(KobukiConfig::new(&port))?;
+            let info = base.info()?;
+            let reading = base.next_odometry()?;
+            let b = reading.basic;
+            if json {
+                print_json(&json!({
+                    "port": port,
+                    "hardware_version": info.hardware.to_string(),
+                    "firmware_version": info.firmware.to_string(),
+                    "udid": info.udid_hex(),
+                    "battery_v": b.battery_v(),
+                    "charger": b.charger_state(),
+                    "on_adapter": b.on_adapter(),
+                    "stats": base.stats(),
+                }))?;
+            } else {
+                println!("{port}: Kobuki");
+                println!("  hardware {}  firmware {}", info.hardware, info.firmware);
+                println!("  unique id {}", info.udid_hex());
+                println!(
+                    "  battery {:.1} V, {:?}{}",
+                    b.battery_v(),
+                    b.charger_state(),
+                    if b.on_adapter() { " (adapter)" } else { "" }
+                );
+            }
+        }
+        KobukiCommand::Odom {
+            port,
+            duration,
+            count,
+            linear,
+            angular,
+            heading,
+            every,
+            json,
+        } => {
+            let mut config = KobukiConfig::new(&port);
+            config.odometry.heading = heading;
+            let mut base = Kobuki::connect(config)?;
+            base.set_interrupt(interrupted());
+            let driving = linear != 0.0 || angular != 0.0;
+            let start = Instant::now();
+            let mut poses = Vec::new();
+            let mut n = 0usize;
+            if !json {
+                println!("stamp_s x_m y_m yaw_deg v_m_s w_rad_s");
+            }
+            while duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
+                && count.is_none_or(|c| n < c)
+            {
+                if driving && n.is_multiple_of(5) {
+                    base.set_velocity(linear, angular)?;
+                }
+                let r = match base.next_odometry() {
+                    Ok(r) => r,
+                    Err(KobukiError::Interrupted { .. }) => break,
+                    Err(e @ KobukiError::Silent { .. }) => {
+                        eprintln!("warning: {e}");
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
+                };
+                n += 1;
+                let o = r.odom;
+                if json {
+                    poses.push(json!({
+                        "stamp_s": r.stamp_s,
+                        "firmware_time_s": o.firmware_time_s,
+                        "x_m": o.x_m,
+                        "y_m": o.y_m,
+                        "yaw_rad": o.yaw_rad,
+                        "v_m_s": o.v_m_s,
+                        "w_rad_s": o.w_rad_s,
+                        "distance_m": o.distance_m,
+                        "pose_covariance": o.pose_covariance,
+                    }));
+                } else if n.is_multiple_of(every.max(1)) {
+                    println!(
+                        "{:.3} {:.4} {:.4} {:.2} {:.3} {:.3}",
+                        r.stamp_s,
+                        o.x_m,
+                        o.y_m,
+                        o.yaw_rad.to_degrees(),
+                        o.v_m_s,
+                        o.w_rad_s
+                    );
+                }
+            }
+            if driving {
+                base.set_velocity(0.0, 0.0)?;
+            }
+            let stats = base.stats();
+            if json {
+                print_json(&json!({
+                    "port": port,
+                    "heading": heading,
+                    "poses": poses,
+                    "stats": stats,
+                }))?;
+            } else {
+                eprintln!(
+                    "{} frames, {} checksum errors, {} bytes skipped, {} reconnects",
+                    stats.frames,
+                    stats.decode.checksum_errors,
+                    stats.decode.skipped_bytes,
+                    stats.reconnects
+                );
+            }
+        }
+        KobukiCommand::Emulate {
+            link,
+            seed,
+            duration,
+            slip,
+            wheel_noise,
+            faults,
+        } => {
+            let mut config = KobukiEmulatorConfig::new(&link);
+            config.seed = seed;
+            config.wheels.slip = slip;
+            config.wheels.speed_noise = wheel_noise;
+            config.faults = faults.faults();
+            interrupted();
+            let handle = kobuki_emulator::spawn(config)
+                .with_context(|| format!("creating the pseudo-terminal at {}", link.display()))?;
+            eprintln!("emulating a Kobuki at {} (Ctrl-C to stop)", link.display());
+            wait_for(duration);
+            let stats = handle.stop();
+            eprintln!(
+                "sent {} frames, obeyed {} base-control commands, drove {:.2} m; {} junk bytes, {} dropped, {} stalls, {} hang-ups",
+                stats.frames_sent,
+                stats.base_control,
+                stats.true_distance_m,
+                stats.junk_bytes,
+                stats.dropped_bytes,
+                stats.stalls,
+                stats.hangups
+            );
+        }
+    }
+    Ok(())
+}
