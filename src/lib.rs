@@ -28,6 +28,7 @@ pub mod geometry;
 pub mod kobuki;
 pub mod lidar2d;
 pub mod lidar3d;
+pub mod live;
 pub mod log;
 pub mod map;
 pub mod overlay;

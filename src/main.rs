@@ -64,6 +64,9 @@ enum Command {
         #[command(subcommand)]
         what: cli::lidar::LidarCommand,
     },
+    /// The live robot: open every device of the rig, record, map as it drives (or emulate it
+    /// all with --emulate).
+    Run(cli::run::RunArgs),
     /// The Kobuki base: information, odometry, an emulator.
     Kobuki {
         #[command(subcommand)]
@@ -280,10 +283,17 @@ fn print_json(value: &serde_json::Value) -> Result<()> {
 }
 
 fn run() -> Result<()> {
+    // A file-size limit (`ulimit -f`) should fail a write, as a full disk does, not kill the
+    // process with SIGXFSZ: the recorder then stops cleanly and keeps what it wrote.
+    // SAFETY: setting a signal's disposition to ignore has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let cli = Cli::parse();
     match cli.command {
         Command::Lidar { what } => cli::lidar::run(what)?,
         Command::Kobuki { what } => cli::kobuki::run(what)?,
+        Command::Run(args) => cli::run::run_cmd(args)?,
         Command::Map(args) => cli::map::run(args)?,
         Command::Record {
             rig,

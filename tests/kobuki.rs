@@ -80,7 +80,7 @@ fn identity_battery_and_gains() {
     let a = base.next_odometry().unwrap();
     let b = base.next_odometry().unwrap();
     let dt_ms = b.basic.timestamp_ms.wrapping_sub(a.basic.timestamp_ms);
-    assert!(dt_ms >= 20 && dt_ms % 20 == 0, "{dt_ms}");
+    assert!(dt_ms >= 20 && dt_ms.is_multiple_of(20), "{dt_ms}");
     let dt = b.stamp_s - a.stamp_s;
     assert!((dt - dt_ms as f64 / 1000.0).abs() < 0.004, "{dt}");
     drop(base);

@@ -6,3 +6,4 @@ pub mod kobuki;
 pub mod lidar;
 pub mod log;
 pub mod map;
+pub mod run;

@@ -24,7 +24,8 @@ use crate::rplidar::protocol::{
     ConfReply, Descriptor, DeviceInfo, Health, Request, RequestDecoder, SampleRate, ans, cmd, conf,
 };
 use crate::sim::Scene;
-use crate::sim::lidar::simulate_scan;
+use crate::sim::lidar::{RevolutionPlan, measure_ray, simulate_scan};
+use crate::sim::live::RobotTrack;
 
 /// One scan mode the emulator offers.
 #[derive(Debug, Clone)]
@@ -45,6 +46,16 @@ pub struct EmulatorConfig {
     pub world_from_lidar: Pose3,
     pub seed: u64,
     pub faults: Faults,
+    /// On a moving robot: each ray is cast at the time it is sent, from the track's pose of
+    /// the base at that time, and `world_from_lidar` is ignored.
+    pub mount: Option<Mount>,
+}
+
+/// A LiDAR on a robot whose true path another emulator drives.
+#[derive(Debug, Clone)]
+pub struct Mount {
+    pub track: RobotTrack,
+    pub base_from_lidar: Pose3,
 }
 
 impl EmulatorConfig {
@@ -61,6 +72,7 @@ impl EmulatorConfig {
             world_from_lidar: Pose3::translation(0.0, 0.0, 0.2),
             seed: 1,
             faults: Faults::default(),
+            mount: None,
         }
     }
 }
@@ -209,6 +221,10 @@ struct Emulator {
     /// Samples waiting to fill a capsule.
     capsule_queue: Vec<(u16, u16, u8)>,
     sim_time: f64,
+    /// On a mount: the reported angle (ROS) of each sample of the revolution, and the track
+    /// time of the stream's start.
+    rev_angles: Vec<f64>,
+    track_t0: f64,
 }
 
 impl Emulator {
@@ -240,6 +256,8 @@ impl Emulator {
             rev_pos: 0,
             capsule_queue: Vec::new(),
             sim_time: 0.0,
+            rev_angles: Vec::new(),
+            track_t0: 0.0,
         }
     }
 
@@ -447,6 +465,9 @@ impl Emulator {
         self.streaming = streaming;
         self.samples_per_s = self.modes[mode].samples_per_s;
         self.stream_start = Instant::now();
+        if let Some(m) = &self.config.mount {
+            self.track_t0 = m.track.now_s();
+        }
         self.emitted = 0;
         self.revolution.clear();
         self.rev_pos = 0;
@@ -463,6 +484,10 @@ impl Emulator {
     /// Simulates the next revolution at the current sample rate, in device order: clockwise
     /// from just past 0 degrees.
     fn next_revolution(&mut self) {
+        if self.config.mount.is_some() {
+            self.plan_revolution();
+            return;
+        }
         let mut spec = self.spec;
         spec.angular_step_deg = 360.0 * spec.scan_rate_hz / self.samples_per_s;
         let noise = spec.typical_noise;
@@ -475,18 +500,11 @@ impl Emulator {
             &mut self.rng,
         );
         self.sim_time += scan.time_increment * scan.ranges.len() as f64;
-        // A-series standard nodes report qualities up to 15 (reference section 1.5).
-        let quality_scale = if matches!(self.config.model, LidarModel::S1) {
-            1.0
-        } else {
-            15.0 / 47.0
-        };
+        let quality_scale = self.quality_scale();
         self.revolution = (0..scan.ranges.len())
             .rev()
             .map(|i| {
-                let clockwise =
-                    (std::f64::consts::PI - scan.angle(i)).rem_euclid(std::f64::consts::TAU);
-                let q6 = ((clockwise.to_degrees() * 64.0).round() as u32 % (360 * 64)) as u16;
+                let q6 = clockwise_q6(scan.angle(i));
                 let mm = (scan.ranges[i] as f64 * 1000.0).round().clamp(0.0, 16000.0) as u16;
                 let q = (scan.intensities[i] as f64 * quality_scale)
                     .round()
@@ -499,9 +517,64 @@ impl Emulator {
         self.with_stats(|s| s.revolutions += 1);
     }
 
-    fn next_sample(&mut self) -> ((u16, u16, u8), bool) {
+    /// A revolution on a mount: angles now, ranges as each sample is sent.
+    fn plan_revolution(&mut self) {
+        let mut spec = self.spec;
+        spec.angular_step_deg = 360.0 * spec.scan_rate_hz / self.samples_per_s;
+        let plan = RevolutionPlan::new(&spec, &mut self.rng);
+        let n = plan.count;
+        // Device order: clockwise, the last ROS ray first.
+        self.rev_angles = (0..n).map(|k| plan.angle(n - 1 - k)).collect();
+        self.revolution = self
+            .rev_angles
+            .iter()
+            .map(|&a| (clockwise_q6(a), 0, 0))
+            .collect();
+        self.rev_pos = 0;
+        self.with_stats(|s| s.revolutions += 1);
+    }
+
+    /// The range and quality of a mounted revolution's sample, cast at track time `t`.
+    fn measure_mounted(&mut self, index: usize, t: f64) -> (u16, u8) {
+        let Some(mount) = &self.config.mount else {
+            return (0, 0);
+        };
+        let world_from_lidar = mount.track.world_from_base(t) * mount.base_from_lidar;
+        let noise = self.spec.typical_noise;
+        let (r, intensity) = measure_ray(
+            &self.config.scene,
+            &self.spec,
+            &noise,
+            &world_from_lidar,
+            self.rev_angles[index],
+            &mut self.rng,
+        );
+        let mm = (r as f64 * 1000.0).round().clamp(0.0, 16000.0) as u16;
+        let q = (intensity as f64 * self.quality_scale())
+            .round()
+            .clamp(0.0, 63.0) as u8;
+        (mm, q)
+    }
+
+    fn quality_scale(&self) -> f64 {
+        // A-series standard nodes report qualities up to 15 (reference section 1.5).
+        if matches!(self.config.model, LidarModel::S1) {
+            1.0
+        } else {
+            15.0 / 47.0
+        }
+    }
+
+    /// The next sample to send; `index` counts samples since the stream started.
+    fn next_sample(&mut self, index: u64) -> ((u16, u16, u8), bool) {
         if self.rev_pos >= self.revolution.len() {
             self.next_revolution();
+        }
+        if self.config.mount.is_some() {
+            let t = self.track_t0 + index as f64 / self.samples_per_s;
+            let (mm, q) = self.measure_mounted(self.rev_pos, t);
+            self.revolution[self.rev_pos].1 = mm;
+            self.revolution[self.rev_pos].2 = q;
         }
         let s = self.revolution[self.rev_pos];
         let first = self.rev_pos == 0;
@@ -516,8 +589,8 @@ impl Emulator {
             Streaming::Dense { .. } => 40,
             _ => 0,
         };
-        for _ in 0..count {
-            let (s, first) = self.next_sample();
+        for i in 0..count {
+            let (s, first) = self.next_sample(self.emitted + i as u64);
             if per_capsule == 0 {
                 out.extend(encode_node(s.0, s.1 * 4, s.2, first));
                 continue;
@@ -556,4 +629,10 @@ impl Emulator {
         }
         out
     }
+}
+
+/// The device's clockwise angle (Q6 degrees) of a ROS angle.
+fn clockwise_q6(ros_angle: f64) -> u16 {
+    let clockwise = (std::f64::consts::PI - ros_angle).rem_euclid(std::f64::consts::TAU);
+    ((clockwise.to_degrees() * 64.0).round() as u32 % (360 * 64)) as u16
 }

@@ -38,6 +38,9 @@ pub struct OdometryConfig {
     /// per second (rad^2 / s), its drift.
     pub gyro_variance_per_rad: f64,
     pub gyro_variance_per_s: f64,
+    /// The pose (x, y, yaw) in the odom frame at the first frame: zero, as kobuki_node starts,
+    /// or where a run that reconnected the base left off.
+    pub start: (f64, f64, f64),
 }
 
 impl OdometryConfig {
@@ -51,6 +54,7 @@ impl OdometryConfig {
             // 0.5% scale error; drift of about 1 degree per minute.
             gyro_variance_per_rad: 0.005f64.powi(2),
             gyro_variance_per_s: (1f64.to_radians() / 60.0).powi(2),
+            start: (0.0, 0.0, 0.0),
         }
     }
 
@@ -166,9 +170,9 @@ impl Odometry {
             last: None,
             gyro_zero: None,
             time_s: 0.0,
-            x: 0.0,
-            y: 0.0,
-            yaw: 0.0,
+            x: config.start.0,
+            y: config.start.1,
+            yaw: config.start.2,
             cov: nalgebra::Matrix3::zeros(),
             v: 0.0,
             w: 0.0,

@@ -177,6 +177,22 @@ impl LogWriter {
         Ok(())
     }
 
+    /// Writes one message already encoded in CDR (`M::to_cdr`), for a caller that hands the
+    /// same bytes on elsewhere.
+    pub fn write_cdr<M: RosMessage>(
+        &mut self,
+        topic: &str,
+        log_time_ns: u64,
+        cdr: &[u8],
+    ) -> Result<(), LogError> {
+        let channel_id = self.channel::<M>(topic)?;
+        self.write_raw(channel_id, log_time_ns, cdr)?;
+        if self.last_flush.elapsed() >= self.flush_interval {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
     /// Writes a JSON message (for simulator truth and other non-ROS records) on `topic`.
     pub fn write_json(
         &mut self,

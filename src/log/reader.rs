@@ -143,6 +143,34 @@ impl LogReader {
     }
 }
 
+/// Where a consumer of messages (the map builder) reads them from: a log file, or a live run
+/// handing over what it records.
+pub trait MessageSource {
+    /// The next message, or `None` at the end.
+    fn next_message(&mut self) -> Option<LogMessage>;
+    /// Bytes consumed and in all, for progress bars (0 when unknown).
+    fn progress(&self) -> (u64, u64);
+    /// `mcap`, `ros1bag` or `live`.
+    fn format(&self) -> &'static str;
+    /// Damage met so far.
+    fn damage(&self) -> Vec<Damage>;
+}
+
+impl MessageSource for LogReader {
+    fn next_message(&mut self) -> Option<LogMessage> {
+        LogReader::next_message(self)
+    }
+    fn progress(&self) -> (u64, u64) {
+        LogReader::progress(self)
+    }
+    fn format(&self) -> &'static str {
+        LogReader::format(self)
+    }
+    fn damage(&self) -> Vec<Damage> {
+        LogReader::damage(self)
+    }
+}
+
 impl Iterator for LogReader {
     type Item = LogMessage;
     fn next(&mut self) -> Option<LogMessage> {

@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::contour::detect::{ContourDetector, DetectedObject};
 use crate::log::mcap_log::{Damage, LogError, LogMessage};
 use crate::log::msgs::{CompressedImageMsg, ImageMsg, OdometryMsg, TfMessage};
-use crate::log::reader::{LogReader, decode, decode_scan};
+use crate::log::reader::{LogReader, MessageSource, decode, decode_scan};
 use crate::map::footprint::{FootprintGrid, fit_outline};
 use crate::map::frame::{EdgeMap, FrameConfig, MapRig, place_scan, process_frame};
 use crate::map::fuse::{ObjectTracker, TrackerConfig, VoxelGrid};
@@ -159,6 +159,29 @@ pub fn build_map(
     config: &MapConfig,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<MapResult, MapError> {
+    let mut reader = LogReader::open(log_path)?;
+    build_map_from(
+        rig,
+        rig_path,
+        log_path,
+        &mut reader,
+        contours,
+        config,
+        progress,
+    )
+}
+
+/// [`build_map`] over any message source (a live run hands over what it records); `log_path`
+/// names the source in the report and in errors.
+pub fn build_map_from(
+    rig: &Rig,
+    rig_path: &Path,
+    log_path: &Path,
+    reader: &mut dyn MessageSource,
+    contours: &ContourSource,
+    config: &MapConfig,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<MapResult, MapError> {
     let started = Instant::now();
     let map_rig = MapRig::from_rig(rig, &rig_path.display().to_string()).map_err(|e| {
         MapError::NothingMapped {
@@ -167,7 +190,6 @@ pub fn build_map(
             topics: "(not read)".into(),
         }
     })?;
-    let mut reader = LogReader::open(log_path)?;
     let topics = Topics {
         scans: map_rig
             .lidars
