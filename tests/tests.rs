@@ -10,5 +10,6 @@ mod detection;
 mod devices;
 mod end_to_end;
 mod kobuki;
+mod live;
 mod logs;
 mod map;

@@ -486,6 +486,8 @@ struct Sink {
     log: Option<LogWriter>,
     log_path: Option<PathBuf>,
     stopped: Option<String>,
+    /// Messages handed to the log before it failed.
+    handed: u64,
     map: Option<Queue<LogMessage>>,
     start: Instant,
 }
@@ -532,13 +534,14 @@ impl Sink {
     fn fail(&mut self, e: LogError) {
         let Some(log) = self.log.take() else { return };
         let kept = log.messages();
+        self.handed = kept;
         // The footer cannot be written either; the chunks already on disk read without it.
         drop(log);
         let path = self.log_path.clone().unwrap_or_default();
         let message = format!(
-            "recording stopped after {:.1} s: {e}; the {} messages in chunks already written to {} are kept (read it with `lidarcam log info`)",
+            "recording stopped after {:.1} s ({kept} messages handed to the log): {e}; every chunk already on disk in {} is kept and reads back (`lidarcam log info {}`), the rest of the run went on",
             self.start.elapsed().as_secs_f64(),
-            kept,
+            path.display(),
             path.display()
         );
         ::log::error!("{message}");
@@ -661,6 +664,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
         log,
         log_path: config.record.clone(),
         stopped: None,
+        handed: 0,
         map: map_queue,
         start,
     };
@@ -840,7 +844,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
     let writer_cpu = thread_cpu_seconds();
     // Close the log, then let the mapper finish what it was handed.
     let recording = config.record.as_ref().map(|path| {
-        let messages = sink.log.as_ref().map_or(0, |l| l.messages());
+        let messages = sink.log.as_ref().map_or(sink.handed, |l| l.messages());
         let mut stopped = sink.stopped.clone();
         if let Some(log) = sink.log.take()
             && let Err(e) = log.finish()
