@@ -171,6 +171,8 @@ pub struct RunReport {
     pub rss_mib_start: f64,
     pub rss_mib_end: f64,
     pub rss_mib_max: f64,
+    /// (seconds, MiB) once a minute, for a long run's memory curve.
+    pub rss_mib_per_minute: Vec<(f64, f64)>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -769,6 +771,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
     let mut max_queue = 0usize;
     let mut rss = (rss_mib(), rss_mib(), rss_mib());
     let mut last_rss = Instant::now();
+    let mut rss_series: Vec<(f64, f64)> = Vec::new();
     let truth = config.truth.clone();
     let mut handle = |item: Item, sink: &mut Sink| {
         let d = depth.fetch_sub(1, Ordering::SeqCst);
@@ -825,6 +828,10 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             rss.1 = now;
             rss.2 = rss.2.max(now);
             last_rss = Instant::now();
+            let at = start.elapsed().as_secs_f64();
+            if rss_series.last().is_none_or(|&(t, _)| at - t >= 59.5) {
+                rss_series.push((at, now));
+            }
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(item) => handle(item, &mut sink),
@@ -924,6 +931,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
         rss_mib_start: rss.0,
         rss_mib_end: rss.1,
         rss_mib_max: rss.2,
+        rss_mib_per_minute: rss_series,
     })
 }
 

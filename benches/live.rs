@@ -1,0 +1,183 @@
+//! The live pipeline held for a long run: two emulated A1s, the emulated base at 50 Hz and a
+//! 30 FPS camera (a folder of rendered frames, looped), recorded to MCAP. Reports CPU share
+//! per stage, resident memory over time, and whether any message was dropped (a gap in the
+//! base's 20 ms frames, in a LiDAR's revolutions, or a camera frame short of 30 a second),
+//! read back from the log.
+//!
+//! `cargo bench --bench live` runs an hour; `-- --seconds N` another length. Without
+//! `--bench` (a smoke run under `cargo test`): 10 s. Frames and the JSON report go to
+//! `target/live-bench/`; the log is deleted once checked.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use lidarcam::live::emulate::{EmulateOptions, EmulatedWorld};
+use lidarcam::live::{CameraSource, RunConfig, run};
+use lidarcam::log::reader::LogReader;
+use lidarcam::rig::Rig;
+use lidarcam::sim::camera::{RenderOptions, render};
+use lidarcam::sim::drive::{DRIVE_START, Trajectory, drive_scene};
+use rand::SeedableRng;
+
+const CAMERA_FPS: f64 = 30.0;
+
+fn bench_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("target/live-bench")
+}
+
+/// 30 frames of the drive's world along its path, rendered once and cached.
+fn frames(rig: &Rig) -> PathBuf {
+    let dir = bench_dir().join("frames");
+    if dir.join("frame-029.png").exists() {
+        return dir;
+    }
+    std::fs::create_dir_all(&dir).unwrap();
+    let trajectory = Trajectory::new(12.0, 0.25, DRIVE_START);
+    let (scene, _) = drive_scene(1, &trajectory, 10.0);
+    let cam = &rig.cameras[0];
+    let model = cam.model().expect("the rig's camera has intrinsics");
+    // Noiseless frames compress as a real camera's MJPEG does (tens of KiB); the simulator's
+    // sensor noise makes PNGs of 400 KiB, which would fill a disk in an hour.
+    let options = RenderOptions {
+        samples_per_side: 1,
+        noise_sigma: 0.0,
+        ..RenderOptions::default()
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    for k in 0..30 {
+        let pose = trajectory.world_from_base(k as f64 / 3.0) * cam.base_from_camera();
+        let image = render(&scene, &model, &pose, &options, &mut rng);
+        image.save(dir.join(format!("frame-{k:03}.png"))).unwrap();
+    }
+    dir
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let full = args.iter().any(|a| a == "--bench");
+    let seconds = args
+        .iter()
+        .position(|a| a == "--seconds")
+        .and_then(|i| args.get(i + 1)?.parse::<f64>().ok())
+        .unwrap_or(if full { 3600.0 } else { 10.0 });
+    let rig_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
+    let rig = Rig::load(&rig_path).unwrap();
+    let frames_dir = frames(&rig);
+    let files = lidarcam::live::camera::folder_images(&frames_dir).unwrap();
+    let frame_bytes: u64 = files
+        .iter()
+        .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
+        .sum::<u64>()
+        / files.len() as u64;
+
+    let world = EmulatedWorld::start(&rig, &EmulateOptions::new(1, seconds)).unwrap();
+    let log = bench_dir().join("soak.mcap");
+    let mut config = RunConfig::new(&rig_path);
+    config.record = Some(log.clone());
+    config.duration = Some(Duration::from_secs_f64(seconds));
+    config.cameras = vec![Some(CameraSource::Folder {
+        dir: frames_dir.clone(),
+        files,
+        fps: CAMERA_FPS,
+        looped: true,
+        latency_s: 0.0,
+    })];
+    config.odom_start = DRIVE_START;
+    eprintln!(
+        "live bench: {seconds} s, two A1s, the base at 50 Hz, a {CAMERA_FPS} FPS camera ({} KiB frames)",
+        frame_bytes / 1024
+    );
+    let report = run(&world.rig, config, Arc::new(AtomicBool::new(false))).unwrap();
+    let emulated = world.stop();
+
+    // Read the log back: per topic, the count and the largest gap between stamps.
+    let mut stamps: BTreeMap<String, (u64, f64, f64)> = BTreeMap::new();
+    for m in LogReader::open(&log).unwrap() {
+        let t = m.log_time_ns as f64 * 1e-9;
+        let e = stamps.entry(m.topic).or_insert((0, t, 0.0));
+        e.2 = e.2.max(t - e.1);
+        e.1 = t;
+        e.0 += 1;
+    }
+    let log_bytes = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
+    let _ = std::fs::remove_file(&log);
+    let gap = |t: &str| stamps.get(t).map_or(f64::INFINITY, |s| s.2);
+    let count = |t: &str| stamps.get(t).map_or(0, |s| s.0);
+    let scan_period = 1.0 / 5.5;
+    let dropped_odom = gap("/odom") > 0.030;
+    let dropped_scans = ["/lidar_low/scan", "/lidar_high/scan"]
+        .iter()
+        .any(|t| gap(t) > 1.5 * scan_period);
+    let images = count("/camera/image_raw/compressed");
+    let images_expected = (report.seconds * CAMERA_FPS).floor() as u64;
+    let dropped_images =
+        images + 2 < images_expected || gap("/camera/image_raw/compressed") > 1.5 / CAMERA_FPS;
+
+    println!("| stage | CPU (% of a core) |");
+    println!("|---|---|");
+    let share = |cpu: f64| 100.0 * cpu / report.seconds;
+    for d in &report.devices {
+        println!(
+            "| {} ({}) driver thread | {:.2} |",
+            d.name,
+            d.kind,
+            share(d.cpu_seconds)
+        );
+    }
+    println!(
+        "| writer (CDR, MCAP, zstd, disk) | {:.2} |",
+        share(report.writer_cpu_seconds)
+    );
+    let stages: f64 =
+        report.devices.iter().map(|d| d.cpu_seconds).sum::<f64>() + report.writer_cpu_seconds;
+    println!(
+        "| emulators and the rest of the process | {:.2} |",
+        share(report.cpu_seconds - stages)
+    );
+    println!("| whole process | {:.2} |", share(report.cpu_seconds));
+    println!();
+    println!(
+        "{:.0} s: {} messages ({} scans + {} scans, {} odometry, {} images of {} expected), log {:.1} MiB; largest gaps: odometry {:.1} ms, scans {:.0} / {:.0} ms, images {:.1} ms; dropped: {}",
+        report.seconds,
+        report.messages,
+        count("/lidar_low/scan"),
+        count("/lidar_high/scan"),
+        count("/odom"),
+        images,
+        images_expected,
+        log_bytes as f64 / (1024.0 * 1024.0),
+        1e3 * gap("/odom"),
+        1e3 * gap("/lidar_low/scan"),
+        1e3 * gap("/lidar_high/scan"),
+        1e3 * gap("/camera/image_raw/compressed"),
+        if dropped_odom || dropped_scans || dropped_images {
+            "YES"
+        } else {
+            "none"
+        }
+    );
+    println!(
+        "memory: {:.1} MiB at the start, {:.1} at the end, peak {:.1}; deepest queue {} messages",
+        report.rss_mib_start, report.rss_mib_end, report.rss_mib_max, report.max_queue
+    );
+    let json = serde_json::json!({
+        "seconds": report.seconds,
+        "report": report,
+        "emulated": emulated,
+        "topics": stamps.iter().map(|(t, s)| (t.clone(), serde_json::json!({"count": s.0, "max_gap_s": s.2}))).collect::<serde_json::Map<_, _>>(),
+        "dropped": dropped_odom || dropped_scans || dropped_images,
+        "log_bytes": log_bytes,
+    });
+    let out = bench_dir().join(if full { "soak.json" } else { "soak-quick.json" });
+    std::fs::write(&out, serde_json::to_string_pretty(&json).unwrap()).unwrap();
+    eprintln!("report: {}", out.display());
+    if !full {
+        assert!(
+            !(dropped_odom || dropped_scans || dropped_images),
+            "messages dropped in the smoke run"
+        );
+    }
+}
