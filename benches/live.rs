@@ -73,7 +73,9 @@ fn main() {
         .sum::<u64>()
         / files.len() as u64;
 
-    let world = EmulatedWorld::start(&rig, &EmulateOptions::new(1, seconds)).unwrap();
+    // The robot stands in the first 20 s of the drive's world (objects along a longer path
+    // would only slow the LiDAR emulators' ray casting, not the pipeline).
+    let world = EmulatedWorld::start(&rig, &EmulateOptions::new(1, 20.0)).unwrap();
     let log = bench_dir().join("soak.mcap");
     let mut config = RunConfig::new(&rig_path);
     config.record = Some(log.clone());

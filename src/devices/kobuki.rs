@@ -209,6 +209,21 @@ impl ClockSync {
     }
 }
 
+impl std::ops::Add for KobukiStats {
+    type Output = KobukiStats;
+    /// Counts of two drivers of one base (before and after it was opened again).
+    fn add(self, b: KobukiStats) -> KobukiStats {
+        KobukiStats {
+            frames: self.frames + b.frames,
+            decode: self.decode + b.decode,
+            reconnects: self.reconnects + b.reconnects,
+            silences: self.silences + b.silences,
+            odometry_restarts: self.odometry_restarts + b.odometry_restarts,
+            commands_sent: self.commands_sent + b.commands_sent,
+        }
+    }
+}
+
 /// A connected Kobuki.
 pub struct Kobuki {
     config: KobukiConfig,
@@ -299,16 +314,7 @@ impl Kobuki {
 
     pub fn stats(&self) -> KobukiStats {
         let mut s = self.stats;
-        let d = self.decoder.stats;
-        let p = self.past_decode;
-        s.decode = FrameStats {
-            frames: p.frames + d.frames,
-            checksum_errors: p.checksum_errors + d.checksum_errors,
-            skipped_bytes: p.skipped_bytes + d.skipped_bytes,
-            resyncs: p.resyncs + d.resyncs,
-            skipped_subpayloads: p.skipped_subpayloads + d.skipped_subpayloads,
-            truncated_payloads: p.truncated_payloads + d.truncated_payloads,
-        };
+        s.decode = self.past_decode + self.decoder.stats;
         s
     }
 
@@ -588,14 +594,7 @@ impl Kobuki {
     fn reconnect(&mut self) -> Result<(), KobukiError> {
         ::log::warn!("{}: base gone, reconnecting", self.config.port);
         let deadline = Instant::now() + self.config.reconnect_timeout;
-        let d = self.decoder.stats;
-        let p = &mut self.past_decode;
-        p.frames += d.frames;
-        p.checksum_errors += d.checksum_errors;
-        p.skipped_bytes += d.skipped_bytes;
-        p.resyncs += d.resyncs;
-        p.skipped_subpayloads += d.skipped_subpayloads;
-        p.truncated_payloads += d.truncated_payloads;
+        self.past_decode = self.past_decode + self.decoder.stats;
         loop {
             if self.interrupted() {
                 return Err(KobukiError::Interrupted {

@@ -109,6 +109,19 @@ pub struct DriverStats {
     pub decode: DecodeStats,
 }
 
+impl std::ops::Add for DriverStats {
+    type Output = DriverStats;
+    /// Counts of two drivers of one device (before and after it was opened again).
+    fn add(self, b: DriverStats) -> DriverStats {
+        DriverStats {
+            scans: self.scans + b.scans,
+            reconnects: self.reconnects + b.reconnects,
+            restarts: self.restarts + b.restarts,
+            decode: self.decode + b.decode,
+        }
+    }
+}
+
 /// A connected RPLiDAR.
 pub struct Rplidar {
     config: RplidarConfig,
@@ -287,7 +300,7 @@ impl Rplidar {
 
     pub fn stats(&self) -> DriverStats {
         let mut s = self.stats;
-        s.decode = add_stats(self.past_decode, self.decoder.stats);
+        s.decode = self.past_decode + self.decoder.stats;
         s
     }
 
@@ -665,7 +678,7 @@ impl Rplidar {
         ::log::warn!("{}: device gone, reconnecting", self.config.port);
         let deadline = Instant::now() + self.config.reconnect_timeout;
         let serial = self.info.serial_hex();
-        self.past_decode = add_stats(self.past_decode, self.decoder.stats);
+        self.past_decode = self.past_decode + self.decoder.stats;
         loop {
             if self.interrupted() {
                 return Err(DriverError::Interrupted {
@@ -723,17 +736,6 @@ impl Drop for Rplidar {
         if let Some(c) = &mut self.capture {
             let _ = c.flush();
         }
-    }
-}
-
-fn add_stats(a: DecodeStats, b: DecodeStats) -> DecodeStats {
-    DecodeStats {
-        skipped_bytes: a.skipped_bytes + b.skipped_bytes,
-        resyncs: a.resyncs + b.resyncs,
-        checksum_errors: a.checksum_errors + b.checksum_errors,
-        implausible_records: a.implausible_records + b.implausible_records,
-        undecoded_records: a.undecoded_records + b.undecoded_records,
-        samples: a.samples + b.samples,
     }
 }
 

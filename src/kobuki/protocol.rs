@@ -80,6 +80,21 @@ pub struct FrameStats {
     pub truncated_payloads: u64,
 }
 
+impl std::ops::Add for FrameStats {
+    type Output = FrameStats;
+    /// Counts over two spans (connections) together.
+    fn add(self, b: FrameStats) -> FrameStats {
+        FrameStats {
+            frames: self.frames + b.frames,
+            checksum_errors: self.checksum_errors + b.checksum_errors,
+            skipped_bytes: self.skipped_bytes + b.skipped_bytes,
+            resyncs: self.resyncs + b.resyncs,
+            skipped_subpayloads: self.skipped_subpayloads + b.skipped_subpayloads,
+            truncated_payloads: self.truncated_payloads + b.truncated_payloads,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 enum FrameState {
     /// Looking for `AA`.

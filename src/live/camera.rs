@@ -44,6 +44,15 @@ pub enum CameraSource {
         latency_s: f64,
     },
     Simulated(Box<SimulatedCamera>),
+    /// A V4L2 device delivering Motion-JPEG (built with `--features v4l2`).
+    #[cfg(feature = "v4l2")]
+    V4l2 {
+        device: String,
+        width: u32,
+        height: u32,
+        fps: f64,
+        latency_s: f64,
+    },
 }
 
 /// Images of a folder, in name order.
@@ -88,8 +97,19 @@ impl CameraSource {
             });
         }
         if source.starts_with("/dev/video") {
+            #[cfg(feature = "v4l2")]
+            return Ok(CameraSource::V4l2 {
+                device: source.to_string(),
+                width: 640,
+                height: 480,
+                fps,
+                // A UVC camera's frame leaves the sensor about a frame period before it is
+                // readable.
+                latency_s: 1.0 / fps.max(1.0),
+            });
+            #[cfg(not(feature = "v4l2"))]
             return Err(format!(
-                "source `{source}` is a V4L2 device, and V4L2 capture is not built into this binary; record from an image folder instead"
+                "source `{source}` is a V4L2 device, and V4L2 capture is not built into this binary (build with `--features v4l2`); or record from an image folder"
             ));
         }
         Err(format!(
@@ -101,6 +121,8 @@ impl CameraSource {
         match self {
             CameraSource::Folder { dir, .. } => dir.display().to_string(),
             CameraSource::Simulated(_) => "simulator".into(),
+            #[cfg(feature = "v4l2")]
+            CameraSource::V4l2 { device, .. } => device.clone(),
         }
     }
 
@@ -174,6 +196,20 @@ impl CameraSource {
                     }
                 }
             }
+            #[cfg(feature = "v4l2")]
+            CameraSource::V4l2 {
+                device,
+                width,
+                height,
+                fps: _,
+                latency_s,
+            } => {
+                if let Err(e) =
+                    v4l2_capture(device, *width, *height, *latency_s, frame_id, stop, send)
+                {
+                    note(format!("{device}: {e}"));
+                }
+            }
             CameraSource::Simulated(sim) => {
                 let mut rng = ChaCha8Rng::seed_from_u64(sim.seed);
                 let period = 1.0 / sim.fps.max(0.1);
@@ -221,4 +257,51 @@ impl CameraSource {
             }
         }
     }
+}
+
+/// Motion-JPEG frames of a V4L2 device, sent as they are (no decoding), stamped when dequeued
+/// less the latency.
+#[cfg(feature = "v4l2")]
+fn v4l2_capture(
+    device: &str,
+    width: u32,
+    height: u32,
+    latency_s: f64,
+    frame_id: &str,
+    stop: &AtomicBool,
+    send: &dyn Fn(f64, CompressedImageMsg) -> bool,
+) -> std::io::Result<()> {
+    use v4l::buffer::Type;
+    use v4l::io::traits::CaptureStream;
+    use v4l::video::Capture;
+    let dev = v4l::Device::with_path(device)?;
+    let mut fmt = dev.format()?;
+    fmt.width = width;
+    fmt.height = height;
+    fmt.fourcc = v4l::FourCC::new(b"MJPG");
+    let fmt = dev.set_format(&fmt)?;
+    if fmt.fourcc != v4l::FourCC::new(b"MJPG") {
+        return Err(std::io::Error::other(format!(
+            "the device offers no Motion-JPEG at {width}x{height} (it chose {})",
+            fmt.fourcc
+        )));
+    }
+    let mut stream = v4l::io::mmap::Stream::with_buffers(&dev, Type::VideoCapture, 4)?;
+    while !stop.load(Ordering::SeqCst) {
+        let (buf, meta) = stream.next()?;
+        let data = buf[..(meta.bytesused as usize).min(buf.len())].to_vec();
+        let stamp = super::now_s() - latency_s;
+        let msg = CompressedImageMsg {
+            header: Header {
+                stamp: Time::from_secs_f64(stamp),
+                frame_id: frame_id.to_string(),
+            },
+            format: "jpeg".into(),
+            data,
+        };
+        if !send(stamp, msg) {
+            break;
+        }
+    }
+    Ok(())
 }

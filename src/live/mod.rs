@@ -315,41 +315,24 @@ fn lidar_thread(
                     break;
                 }
                 if let Ok(mut r) = report.lock() {
-                    r.lidar = Some(sum_driver(past, l.stats()));
+                    r.lidar = Some(past + l.stats());
                 }
             }
             Err(DriverError::Interrupted { .. }) => break,
             Err(e) => {
                 note(format!("dropped out: {e}; reconnecting"));
-                past = sum_driver(past, l.stats());
+                past = past + l.stats();
                 lidar_opt = None;
             }
         }
     }
     if let Some(mut l) = lidar_opt {
         let _ = l.stop();
-        past = sum_driver(past, l.stats());
+        past = past + l.stats();
     }
     if let Ok(mut r) = report.lock() {
         r.lidar = Some(past);
         r.cpu_seconds = thread_cpu_seconds();
-    }
-}
-
-fn sum_driver(a: DriverStats, b: DriverStats) -> DriverStats {
-    let (x, y) = (a.decode, b.decode);
-    DriverStats {
-        scans: a.scans + b.scans,
-        reconnects: a.reconnects + b.reconnects,
-        restarts: a.restarts + b.restarts,
-        decode: crate::rplidar::DecodeStats {
-            skipped_bytes: x.skipped_bytes + y.skipped_bytes,
-            resyncs: x.resyncs + y.resyncs,
-            checksum_errors: x.checksum_errors + y.checksum_errors,
-            implausible_records: x.implausible_records + y.implausible_records,
-            undecoded_records: x.undecoded_records + y.undecoded_records,
-            samples: x.samples + y.samples,
-        },
     }
 }
 
@@ -412,7 +395,7 @@ fn base_thread(
                     break;
                 }
                 if let Ok(mut rep) = report.lock() {
-                    rep.base = Some(sum_base(past, b.stats()));
+                    rep.base = Some(past + b.stats());
                 }
             }
             Err(KobukiError::Interrupted { .. }) => break,
@@ -424,37 +407,18 @@ fn base_thread(
             }
             Err(e) => {
                 note(format!("dropped out: {e}; reconnecting"));
-                past = sum_base(past, b.stats());
+                past = past + b.stats();
                 base_opt = None;
             }
         }
     }
     if let Some(mut b) = base_opt {
         let _ = b.set_velocity(0.0, 0.0);
-        past = sum_base(past, b.stats());
+        past = past + b.stats();
     }
     if let Ok(mut r) = report.lock() {
         r.base = Some(past);
         r.cpu_seconds = thread_cpu_seconds();
-    }
-}
-
-fn sum_base(a: KobukiStats, b: KobukiStats) -> KobukiStats {
-    let (x, y) = (a.decode, b.decode);
-    KobukiStats {
-        frames: a.frames + b.frames,
-        decode: crate::kobuki::FrameStats {
-            frames: x.frames + y.frames,
-            checksum_errors: x.checksum_errors + y.checksum_errors,
-            skipped_bytes: x.skipped_bytes + y.skipped_bytes,
-            resyncs: x.resyncs + y.resyncs,
-            skipped_subpayloads: x.skipped_subpayloads + y.skipped_subpayloads,
-            truncated_payloads: x.truncated_payloads + y.truncated_payloads,
-        },
-        reconnects: a.reconnects + b.reconnects,
-        silences: a.silences + b.silences,
-        odometry_restarts: a.odometry_restarts + b.odometry_restarts,
-        commands_sent: a.commands_sent + b.commands_sent,
     }
 }
 

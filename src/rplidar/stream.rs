@@ -91,6 +91,21 @@ pub struct DecodeStats {
     pub samples: u64,
 }
 
+impl std::ops::Add for DecodeStats {
+    type Output = DecodeStats;
+    /// Counts over two spans (connections) together.
+    fn add(self, b: DecodeStats) -> DecodeStats {
+        DecodeStats {
+            skipped_bytes: self.skipped_bytes + b.skipped_bytes,
+            resyncs: self.resyncs + b.resyncs,
+            checksum_errors: self.checksum_errors + b.checksum_errors,
+            implausible_records: self.implausible_records + b.implausible_records,
+            undecoded_records: self.undecoded_records + b.undecoded_records,
+            samples: self.samples + b.samples,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum State {
     /// Waiting for a descriptor (after a command, or at the start).
