@@ -94,6 +94,10 @@ pub struct BaseSpec {
     /// Where the odometry's heading comes from: `gyro` (default, as kobuki_node) or `encoders`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub heading: Option<crate::kobuki::odometry::HeadingSource>,
+    /// Seconds from a frame leaving the base to its bytes being readable here, besides the
+    /// serial line itself. Default: 0.001 (the FTDI latency timer the Kobuki's udev rule sets).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_s: Option<f64>,
 }
 
 /// A 2D LiDAR on the rig.
@@ -165,6 +169,10 @@ pub struct CameraSpec {
     /// Frame rate when recording. Default: 10.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fps: Option<f64>,
+    /// Seconds from exposure to the frame being readable (`lidarcam run` subtracts it from the
+    /// arrival time). Default: 0 for an image folder, one frame period for a V4L2 device.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_s: Option<f64>,
 }
 
 impl CameraSpec {

@@ -280,3 +280,55 @@ fn a_full_disk_stops_the_recording_cleanly_and_keeps_what_was_written() {
     assert!(kept <= v["recording"]["messages"].as_u64().unwrap() + 1);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn ctrl_c_finishes_the_run_cleanly_and_loses_nothing() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = std::env::temp_dir().join(format!("lidarcam-run-ctrlc-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_lidarcam"))
+        .args([
+            "run",
+            "--rig",
+            &rig_path(),
+            "--emulate",
+            "--duration",
+            "120",
+            "--out",
+            dir.to_str().unwrap(),
+            "--json",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(8));
+    // SAFETY: sending a signal to our own child has no preconditions.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGINT);
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let seconds = v["seconds"].as_f64().unwrap();
+    assert!(seconds > 6.0 && seconds < 20.0, "{seconds}");
+    // Every message handed over is in the log, which was closed (its summary written).
+    let log = dir.join("run.mcap");
+    let counts = topic_counts(&log);
+    assert_eq!(
+        counts.values().sum::<u64>(),
+        v["recording"]["messages"].as_u64().unwrap()
+    );
+    let (ok, info, _) = lidarcam(&["log", "info", log.to_str().unwrap(), "--json"]);
+    assert!(ok);
+    let info: serde_json::Value = serde_json::from_str(&info).unwrap();
+    assert!(info["damage"].as_array().unwrap().is_empty(), "{info}");
+    // The map was finished and written.
+    assert!(v["map"]["error"].is_null(), "{}", v["map"]);
+    assert!(dir.join("map/objects.json").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

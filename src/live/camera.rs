@@ -80,8 +80,13 @@ fn read_image(f: &Path) -> Result<(String, Vec<u8>), String> {
 }
 
 impl CameraSource {
-    /// The rig's `source`: an image folder. A V4L2 device is refused with a clear message.
-    pub fn from_rig_source(source: &str, fps: f64) -> Result<CameraSource, String> {
+    /// The rig's `source`: an image folder, or a V4L2 device when built with the `v4l2`
+    /// feature (refused with a clear message otherwise). `latency_s`: the rig's, if it says.
+    pub fn from_rig_source(
+        source: &str,
+        fps: f64,
+        latency_s: Option<f64>,
+    ) -> Result<CameraSource, String> {
         let path = Path::new(source);
         if path.is_dir() {
             let files = folder_images(path).map_err(|e| format!("{source}: {e}"))?;
@@ -93,7 +98,7 @@ impl CameraSource {
                 files,
                 fps,
                 looped: false,
-                latency_s: 0.0,
+                latency_s: latency_s.unwrap_or(0.0),
             });
         }
         if source.starts_with("/dev/video") {
@@ -105,7 +110,7 @@ impl CameraSource {
                 fps,
                 // A UVC camera's frame leaves the sensor about a frame period before it is
                 // readable.
-                latency_s: 1.0 / fps.max(1.0),
+                latency_s: latency_s.unwrap_or(1.0 / fps.max(1.0)),
             });
             #[cfg(not(feature = "v4l2"))]
             return Err(format!(

@@ -101,6 +101,7 @@ impl EmulatedWorld {
             ticks_per_metre: 11724.41658,
             port: None,
             heading: None,
+            latency_s: None,
         });
         let base_link = link_dir.join("base");
         let mut kc = KobukiEmulatorConfig::new(&base_link);

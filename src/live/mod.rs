@@ -556,6 +556,9 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             })?;
             let mut c = KobukiConfig::new(&port);
             c.odometry = OdometryConfig::from_base(b);
+            if let Some(l) = b.latency_s {
+                c.latency_s = l;
+            }
             c.odometry.start = config.odom_start;
             let k = Kobuki::connect(c.clone()).map_err(|e| RunError::Base(e.to_string()))?;
             Some((port, c, k))
@@ -567,12 +570,11 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
         let source = match config.cameras.get_mut(i).and_then(|c| c.take()) {
             Some(s) => s,
             None => match &cam.source {
-                Some(s) => CameraSource::from_rig_source(s, cam.fps.unwrap_or(10.0)).map_err(
-                    |message| RunError::Camera {
+                Some(s) => CameraSource::from_rig_source(s, cam.fps.unwrap_or(10.0), cam.latency_s)
+                    .map_err(|message| RunError::Camera {
                         name: cam.name.clone(),
                         message,
-                    },
-                )?,
+                    })?,
                 None => continue,
             },
         };

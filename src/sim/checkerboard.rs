@@ -525,6 +525,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             base_from_camera: PoseRecord::from(&camera_nominal),
             source: None,
             fps: None,
+            latency_s: None,
         }],
         lidar3d: Some(Lidar3dSpec {
             name: "lidar3d".into(),
