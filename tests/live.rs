@@ -332,3 +332,39 @@ fn ctrl_c_finishes_the_run_cleanly_and_loses_nothing() {
     assert!(dir.join("map/objects.json").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_rig_whose_devices_are_missing_or_uncalibrated_is_refused_before_anything_starts() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let log =
+        std::env::temp_dir().join(format!("lidarcam-run-refused-{}.mcap", std::process::id()));
+    let (ok, _, stderr) = lidarcam(&[
+        "run",
+        "--rig",
+        &rig_path(),
+        "--record",
+        log.to_str().unwrap(),
+        "--duration",
+        "1",
+    ]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("lidar_low") && stderr.contains("/dev/ttyUSB0"),
+        "{stderr}"
+    );
+    assert!(
+        !log.exists(),
+        "nothing is written before every device answers"
+    );
+    let (ok, _, stderr) = lidarcam(&[
+        "run",
+        "--rig",
+        &rig_path(),
+        "--map",
+        "/tmp/x",
+        "--duration",
+        "1",
+    ]);
+    assert!(!ok);
+    assert!(stderr.contains("calibrate vboard"), "{stderr}");
+}
