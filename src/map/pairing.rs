@@ -29,6 +29,11 @@ pub struct PairingConfig {
     /// or some stream has passed it by `stall_s`: a stream that stopped does not stall the map).
     pub horizon_s: f64,
     pub stall_s: f64,
+    /// Odometry and scans are kept this long behind the oldest pending image (or the newest
+    /// message), for images that arrive late: a camera's latency, or the simulator's renderer
+    /// in `lidarcam run --emulate`, which sends a frame a second or more after its stamp on a
+    /// busy machine.
+    pub keep_s: f64,
 }
 
 impl Default for PairingConfig {
@@ -40,6 +45,7 @@ impl Default for PairingConfig {
             clock_jump_s: 1.0,
             horizon_s: 0.4,
             stall_s: 2.0,
+            keep_s: 3.0,
         }
     }
 }
@@ -390,7 +396,7 @@ impl Pairer {
             .front()
             .map_or(self.latest, |(t, _)| *t)
             .min(self.latest)
-            - 1.0;
+            - self.config.keep_s;
         for q in &mut self.scans {
             while q.len() > 1 && q[1].stamp < keep_from {
                 q.pop_front();
@@ -514,9 +520,9 @@ mod tests {
                 2 => p.push_scan(1, scan(t), &mut out),
                 _ => p.push_image(t, ImagePayload::Compressed(vec![]), &mut out),
             }
-            // Bounded by the stall bound plus a second of every stream (50 + 2 x 5.5 + 2 Hz),
-            // however long the stream runs.
-            let bound = (p.config.stall_s + 1.5) * 63.0;
+            // Bounded by the stall bound plus what is kept for late images, of every stream
+            // (50 + 2 x 5.5 + 2 Hz), however long the stream runs.
+            let bound = (p.config.stall_s + p.config.keep_s + 0.5) * 63.0;
             assert!(
                 (p.held() as f64) < bound,
                 "buffers stay bounded: {}",
