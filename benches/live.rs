@@ -108,15 +108,28 @@ fn main() {
     let _ = std::fs::remove_file(&log);
     let gap = |t: &str| stamps.get(t).map_or(f64::INFINITY, |s| s.2);
     let count = |t: &str| stamps.get(t).map_or(0, |s| s.0);
-    let scan_period = 1.0 / 5.5;
-    let dropped_odom = gap("/odom") > 0.030;
-    let dropped_scans = ["/lidar_low/scan", "/lidar_high/scan"]
+    // Dropped: a message a device sent that the log lacks. The emulators count what they sent
+    // until they were stopped, a moment after the run stopped reading: every base frame but
+    // those of that moment (up to 0.1 s, 5 frames), every revolution but the first (cut, as
+    // the SDK drops it) and those begun in that moment (up to 2), every camera frame the rate
+    // asks for. Gaps between stamps are
+    // printed too: an emulator starved of CPU skips frames on its own 20 ms grid (a gap, but
+    // nothing the pipeline lost).
+    let device = |name: &str| report.devices.iter().find(|d| d.name == name);
+    let recorded = |name: &str| device(name).map_or(0, |d| d.messages);
+    let dropped_odom = recorded("base") + 5 < emulated.base.frames_sent;
+    let dropped_scans = emulated
+        .lidars
         .iter()
-        .any(|t| gap(t) > 1.5 * scan_period);
+        .any(|(name, s)| recorded(name) + 3 < s.revolutions);
     let images = count("/camera/image_raw/compressed");
     let images_expected = (report.seconds * CAMERA_FPS).floor() as u64;
-    let dropped_images =
-        images + 2 < images_expected || gap("/camera/image_raw/compressed") > 1.5 / CAMERA_FPS;
+    let dropped_images = images + 2 < images_expected;
+    let in_log = |t: &str, name: &str| count(t) == recorded(name);
+    let log_complete = in_log("/odom", "base")
+        && in_log("/lidar_low/scan", "lidar_low")
+        && in_log("/lidar_high/scan", "lidar_high");
+    let dropped = dropped_odom || dropped_scans || dropped_images || !log_complete;
 
     println!("| stage | CPU (% of a core) |");
     println!("|---|---|");
@@ -142,12 +155,15 @@ fn main() {
     println!("| whole process | {:.2} |", share(report.cpu_seconds));
     println!();
     println!(
-        "{:.0} s: {} messages ({} scans + {} scans, {} odometry, {} images of {} expected), log {:.1} MiB; largest gaps: odometry {:.1} ms, scans {:.0} / {:.0} ms, images {:.1} ms; dropped: {}",
+        "{:.0} s: {} messages ({} of {} revolutions + {} of {}, {} of {} base frames, {} images of {} expected), log {:.1} MiB; largest gaps: odometry {:.1} ms, scans {:.0} / {:.0} ms, images {:.1} ms; dropped: {}",
         report.seconds,
         report.messages,
         count("/lidar_low/scan"),
+        emulated.lidars[0].1.revolutions,
         count("/lidar_high/scan"),
+        emulated.lidars[1].1.revolutions,
         count("/odom"),
+        emulated.base.frames_sent,
         images,
         images_expected,
         log_bytes as f64 / (1024.0 * 1024.0),
@@ -170,7 +186,7 @@ fn main() {
         "report": report,
         "emulated": emulated,
         "topics": stamps.iter().map(|(t, s)| (t.clone(), serde_json::json!({"count": s.0, "max_gap_s": s.2}))).collect::<serde_json::Map<_, _>>(),
-        "dropped": dropped_odom || dropped_scans || dropped_images,
+        "dropped": dropped,
         "log_bytes": log_bytes,
     });
     let out = bench_dir().join(if full { "soak.json" } else { "soak-quick.json" });
