@@ -10,10 +10,11 @@ use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use serialport::SerialPort;
 
+use crate::devices::{is_gone, now_s};
 use crate::kobuki::odometry::{OdomEstimate, Odometry, OdometryConfig};
 use crate::kobuki::protocol::{
     BasicSensorData, Command, ControllerGains, Feedback, FrameDecoder, FrameStats, InertialData,
@@ -154,20 +155,6 @@ pub struct KobukiStats {
     /// counters had restarted).
     pub odometry_restarts: u64,
     pub commands_sent: u64,
-}
-
-fn now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
-
-fn is_gone(e: &std::io::Error) -> bool {
-    !matches!(
-        e.kind(),
-        ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted
-    )
 }
 
 /// Maps the firmware's millisecond clock to host time. Every frame's arrival is its send time

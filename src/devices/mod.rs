@@ -14,3 +14,22 @@ pub use kobuki::{Kobuki, KobukiConfig, KobukiError};
 pub use pty::Faults;
 pub use rplidar::{DriverError, DriverStats, Rplidar, RplidarConfig};
 pub use rplidar_emulator::{EmulatorConfig, EmulatorHandle};
+
+/// Seconds since the Unix epoch: the host clock every driver stamps arrivals with.
+pub fn now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+/// Whether an I/O error means the device is gone (unplugged, pseudo-terminal closed), as
+/// opposed to a read that merely timed out.
+pub(crate) fn is_gone(e: &std::io::Error) -> bool {
+    !matches!(
+        e.kind(),
+        std::io::ErrorKind::TimedOut
+            | std::io::ErrorKind::WouldBlock
+            | std::io::ErrorKind::Interrupted
+    )
+}

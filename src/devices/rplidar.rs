@@ -9,10 +9,11 @@
 use std::io::{ErrorKind, Read, Write};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use serialport::{ClearBuffer, SerialPort};
 
+use crate::devices::{is_gone, now_s};
 use crate::lidar2d::LaserScan;
 use crate::rplidar::protocol::{
     ConfReply, Descriptor, MotorControl, SampleRate, ans, cmd, conf, encode_express_scan,
@@ -147,13 +148,6 @@ pub struct Rplidar {
     pub warnings: Vec<String>,
 }
 
-fn now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
-
 fn open_port(config: &RplidarConfig) -> Result<Box<dyn SerialPort>, DriverError> {
     serialport::new(&config.port, config.baud)
         .timeout(READ_SLICE)
@@ -162,15 +156,6 @@ fn open_port(config: &RplidarConfig) -> Result<Box<dyn SerialPort>, DriverError>
             port: config.port.clone(),
             source,
         })
-}
-
-/// Whether an I/O error means the device is gone (unplugged, pseudo-terminal closed), as
-/// opposed to a read that merely timed out.
-fn is_gone(e: &std::io::Error) -> bool {
-    !matches!(
-        e.kind(),
-        ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted
-    )
 }
 
 impl Rplidar {

@@ -187,7 +187,7 @@ impl CameraSource {
                         std::thread::sleep(next - now);
                     }
                     next += period;
-                    let stamp = super::now_s() - latency_s;
+                    let stamp = crate::devices::now_s() - latency_s;
                     let msg = CompressedImageMsg {
                         header: Header {
                             stamp: Time::from_secs_f64(stamp),
@@ -295,7 +295,7 @@ fn v4l2_capture(
     while !stop.load(Ordering::SeqCst) {
         let (buf, meta) = stream.next()?;
         let data = buf[..(meta.bytesused as usize).min(buf.len())].to_vec();
-        let stamp = super::now_s() - latency_s;
+        let stamp = crate::devices::now_s() - latency_s;
         let msg = CompressedImageMsg {
             header: Header {
                 stamp: Time::from_secs_f64(stamp),

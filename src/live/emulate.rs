@@ -94,7 +94,7 @@ impl EmulatedWorld {
         let (scene, objects) = drive_scene(options.seed, &trajectory, options.seconds);
         let scene = Arc::new(scene);
         let track = RobotTrack::new(DRIVE_START);
-        let unix_at_epoch = super::now_s() - track.now_s();
+        let unix_at_epoch = crate::devices::now_s() - track.now_s();
         let mut out = exactly_calibrated_rig(rig);
         let base_spec = out.base.clone().unwrap_or(BaseSpec {
             wheel_base_m: 0.230,

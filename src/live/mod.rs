@@ -19,13 +19,13 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 use crate::contour::ContourDetector;
 use crate::devices::kobuki::{Kobuki, KobukiConfig, KobukiError, KobukiStats, OdomReading};
-use crate::devices::{DriverError, DriverStats, Rplidar, RplidarConfig};
+use crate::devices::{DriverError, DriverStats, Rplidar, RplidarConfig, now_s};
 use crate::geometry::Pose3;
 use crate::kobuki::OdometryConfig;
 use crate::lidar2d::LaserScan;
@@ -195,14 +195,6 @@ pub enum RunError {
     Log(#[from] LogError),
 }
 
-/// Seconds since the Unix epoch.
-pub fn now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
-
 /// CPU seconds of the calling thread.
 pub fn thread_cpu_seconds() -> f64 {
     let mut ts = libc::timespec {
@@ -228,7 +220,7 @@ pub fn rss_mib() -> f64 {
 /// What device threads hand to the writer.
 enum Item {
     Scan(usize, LaserScan),
-    Odom(OdomReading),
+    Odom(usize, OdomReading),
     Image(usize, f64, CompressedImageMsg),
     Event(usize, DeviceEvent),
 }
@@ -391,7 +383,7 @@ fn base_thread(
                     silent = false;
                 }
                 last_pose = (r.odom.x_m, r.odom.y_m, r.odom.yaw_rad);
-                if !queue.send(Item::Odom(r)) {
+                if !queue.send(Item::Odom(index, r)) {
                     break;
                 }
                 if let Ok(mut rep) = report.lock() {
@@ -692,7 +684,6 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 .expect("spawning a thread"),
         );
     }
-    let mut camera_topics = Vec::new();
     for (name, frame_id, source) in cameras {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
@@ -702,7 +693,6 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             topic: format!("/{name}/image_raw/compressed"),
             ..Default::default()
         }));
-        camera_topics.push((i, format!("/{name}/image_raw/compressed")));
         reports.push(report.clone());
         let (q, s) = (queue.clone(), stop.clone());
         threads.push(
@@ -749,8 +739,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 sink.put(&names[i].1, scan.stamp, &scan_to_msg(&scan, frame));
                 counts[i] += 1;
             }
-            Item::Odom(r) => {
-                let i = names.iter().position(|n| n.0 == "base").unwrap_or(0);
+            Item::Odom(i, r) => {
                 let o = r.odom;
                 let pose = planar_pose(o.x_m, o.y_m, o.yaw_rad);
                 let mut msg =
@@ -774,12 +763,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 counts[i] += 1;
             }
             Item::Image(i, stamp, msg) => {
-                let topic = camera_topics
-                    .iter()
-                    .find(|(k, _)| *k == i)
-                    .map(|(_, t)| t.clone())
-                    .unwrap_or_default();
-                sink.put(&topic, stamp, &msg);
+                sink.put(&names[i].1, stamp, &msg);
                 counts[i] += 1;
             }
             Item::Event(i, e) => events[i].push(e),

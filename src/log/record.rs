@@ -9,10 +9,11 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
-use crate::devices::{DriverStats, Rplidar, RplidarConfig};
+use crate::devices::{DriverStats, Rplidar, RplidarConfig, now_s};
 use crate::lidar2d::{LaserScan, LidarModel};
+use crate::live::camera::folder_images;
 use crate::log::convert::{nanos, rig_static_transforms, scan_to_msg};
 use crate::log::mcap_log::{LogError, LogWriter};
 use crate::log::msgs::{CompressedImageMsg, Header, Time};
@@ -102,13 +103,6 @@ pub fn process_usage() -> (f64, f64) {
     )
 }
 
-fn now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
-
 enum Item {
     Scan(usize, LaserScan),
     Image(usize, f64, CompressedImageMsg),
@@ -146,20 +140,6 @@ fn lidar_thread(
         s.0 = lidar.stats();
         s.1 = result.err();
     }
-}
-
-/// Images of a folder, in name order.
-fn folder_images(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension()
-                .and_then(|x| x.to_str())
-                .is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
-        })
-        .collect();
-    files.sort();
-    Ok(files)
 }
 
 fn camera_thread(
