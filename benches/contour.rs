@@ -8,7 +8,7 @@
 
 use std::time::Instant;
 
-use lidarcam::contour::detect::{ContourDetector, default_model_path};
+use lidarcam::contour::detect::ContourDetector;
 use lidarcam::sim::contours::render_contour_sample;
 
 fn median(v: &mut [f64]) -> f64 {
@@ -19,7 +19,7 @@ fn median(v: &mut [f64]) -> f64 {
 fn main() {
     let quick = !std::env::args().any(|a| a == "--bench");
     let frames = if quick { 3 } else { 60 };
-    let detector = ContourDetector::load(&default_model_path()).expect("the shipped model");
+    let detector = ContourDetector::shipped().expect("the shipped model");
     let views: Vec<image::RgbImage> = (0..frames.min(12))
         .map(|i| render_contour_sample(4242, i as u64).image)
         .collect();
@@ -64,7 +64,7 @@ fn main() {
     std::thread::scope(|s| {
         for _ in 0..threads {
             s.spawn(|| {
-                let d = ContourDetector::load(&default_model_path()).unwrap();
+                let d = ContourDetector::shipped().unwrap();
                 for i in 0..frames {
                     d.detect(&views[i % views.len()]).unwrap();
                 }

@@ -23,7 +23,7 @@ use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use lidarcam::contour::detect::{ContourDetector, DetectedObject, default_model_path};
+use lidarcam::contour::detect::{ContourDetector, DetectedObject};
 use lidarcam::demo::{as_built_rig, calibrate_and_write, summary_table};
 use lidarcam::log::mcap_log::LogWriter;
 use lidarcam::log::msgs::{
@@ -1186,7 +1186,7 @@ fn main() {
         let b = Bench {
             dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("target/map-bench"),
             quick,
-            detector: ContourDetector::load(&default_model_path()).expect("the shipped model"),
+            detector: ContourDetector::shipped().expect("the shipped model"),
         };
         if let Err(e) = memory_child(&b, loops) {
             eprintln!("memory child: {e}");
@@ -1212,7 +1212,7 @@ fn main() {
     let want = |p: &str| parts.is_empty() || parts.iter().any(|x| x == p);
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/map-bench");
     std::fs::create_dir_all(&dir).expect("bench output folder");
-    let detector = ContourDetector::load(&default_model_path()).expect("the shipped model");
+    let detector = ContourDetector::shipped().expect("the shipped model");
     let b = Bench {
         dir,
         quick,

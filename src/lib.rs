@@ -25,6 +25,7 @@ pub mod contour;
 pub mod demo;
 pub mod devices;
 pub mod geometry;
+pub mod image_decode;
 pub mod kobuki;
 pub mod lidar2d;
 pub mod lidar3d;

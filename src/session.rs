@@ -62,7 +62,7 @@ pub enum SessionError {
     Image {
         path: PathBuf,
         #[source]
-        source: image::ImageError,
+        source: crate::image_decode::ImageDecodeError,
     },
     #[error("cannot write image {path}: {source}")]
     ImageWrite {
@@ -255,12 +255,12 @@ impl Session {
             path: image_path.clone(),
             source,
         })?;
-        let image = image::load_from_memory(&bytes)
+        let image = crate::image_decode::decode_bytes(&bytes)
             .map_err(|source| SessionError::Image {
                 path: image_path,
                 source,
             })?
-            .to_rgb8();
+            .into_rgb8();
         let mut scans = BTreeMap::new();
         for lidar in &self.manifest.lidars {
             let rel = files

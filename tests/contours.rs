@@ -161,7 +161,7 @@ fn sim_contours_and_contour_label_commands() {
 mod detector {
     use std::path::Path;
 
-    use lidarcam::contour::detect::{ContourDetector, ContourError, default_model_path};
+    use lidarcam::contour::detect::{ContourDetector, ContourError};
     use lidarcam::contour::eval::evaluate_dataset;
     use lidarcam::sim::contours::{render_contour_sample, write_contour_dataset};
 
@@ -207,7 +207,7 @@ mod detector {
         // A seed training never saw (training used 100, validation 200).
         let dir = tempdir("contour-fresh");
         write_contour_dataset(&dir, 24, 9001).unwrap();
-        let detector = ContourDetector::load(&default_model_path()).unwrap();
+        let detector = ContourDetector::shipped().unwrap();
         let r = evaluate_dataset(&detector, &dir, None).unwrap();
         println!(
             "shipped model on 24 fresh views: ODS F {:.3}, OIS F {:.3}, AP {:.3}, MSE {:.4}, Canny ODS F {:.3}",
@@ -226,7 +226,7 @@ mod detector {
     #[test]
     fn any_image_size_maps_back_to_its_pixels() {
         let _exclusive = crate::common::cpu_exclusive();
-        let detector = ContourDetector::load(&default_model_path()).unwrap();
+        let detector = ContourDetector::shipped().unwrap();
         let s = render_contour_sample(9002, 0);
         let wide =
             image::imageops::resize(&s.image, 640, 360, image::imageops::FilterType::Triangle);

@@ -75,8 +75,7 @@ pub fn run_sim_intrinsics(views: usize, seed: u64, out: PathBuf) -> Result<()> {
 }
 
 fn load_gray(path: &std::path::Path) -> Result<(image::RgbImage, GrayF32)> {
-    let img =
-        image::open(path).map_err(|e| anyhow!("cannot read image {}: {e}", path.display()))?;
+    let img = lidarcam::image_decode::read_image_file(path)?;
     let gray = gray_f32(&img);
     Ok((img.to_rgb8(), gray))
 }

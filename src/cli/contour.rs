@@ -6,8 +6,8 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use serde_json::json;
 
-use lidarcam::contour::detect::default_model_path;
 use lidarcam::contour::{ContourDetector, Detection, LabelOptions, paper_label};
+use lidarcam::image_decode::read_image_file;
 
 use crate::print_json;
 
@@ -17,7 +17,7 @@ pub enum ContourCommand {
     Detect {
         #[arg(long)]
         image: PathBuf,
-        /// The ONNX model (default: models/contour.onnx of this repository).
+        /// The ONNX model (default: the model built into lidarcam).
         #[arg(long)]
         model: Option<PathBuf>,
         /// Write an overlay: outlines over the image.
@@ -88,8 +88,7 @@ fn parse_rgb(s: &str) -> Result<[u8; 3], String> {
 }
 
 fn load_detector(model: Option<PathBuf>) -> Result<ContourDetector> {
-    let path = model.unwrap_or_else(default_model_path);
-    Ok(ContourDetector::load(&path)?)
+    Ok(ContourDetector::load_or_shipped(model.as_deref())?)
 }
 
 pub fn run(cmd: ContourCommand) -> Result<()> {
@@ -103,9 +102,7 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
         } => {
             let mut detector = load_detector(model)?;
             detector.threshold = threshold;
-            let img = image::open(&image)
-                .with_context(|| format!("reading the image {}", image.display()))?
-                .to_rgb8();
+            let img = read_image_file(&image)?.into_rgb8();
             let d = detector.detect(&img)?;
             if let Some(o) = &out {
                 overlay_contours(&img, &d)
@@ -175,9 +172,7 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
             if !(0.0..=1.0).contains(&min_saturation) {
                 bail!("--min-saturation must be in [0, 1], got {min_saturation}");
             }
-            let img = image::open(&image)
-                .with_context(|| format!("reading the image {}", image.display()))?
-                .to_rgb8();
+            let img = read_image_file(&image)?.into_rgb8();
             let opts = LabelOptions {
                 min_saturation,
                 background,

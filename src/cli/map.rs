@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use lidarcam::contour::detect::{ContourDetector, default_model_path};
+use lidarcam::contour::detect::ContourDetector;
 use lidarcam::map::build::{ContourSource, MapConfig, MapReport, MapResult, build_map};
 use lidarcam::map::write::write_map_outputs;
 use lidarcam::rig::Rig;
@@ -23,7 +23,7 @@ pub struct MapArgs {
     /// Where to write map.ply, map.pcd, objects.csv, objects.json, map.mcap and overview.png.
     #[arg(long, default_value = "map-out")]
     pub out: PathBuf,
-    /// The contour model (ONNX).
+    /// The contour model (ONNX; default: the model built into lidarcam).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Voxel side of the merged point map, metres.
@@ -61,10 +61,7 @@ pub fn map_log(
     show_progress: bool,
 ) -> Result<MapResult> {
     let rig = Rig::load(rig_path)?;
-    let model = model
-        .map(Path::to_path_buf)
-        .unwrap_or_else(default_model_path);
-    let detector = ContourDetector::load(&model)?;
+    let detector = ContourDetector::load_or_shipped(model)?;
     let bar = if show_progress && std::io::stderr().is_terminal() {
         let b = ProgressBar::new(0);
         b.set_style(
@@ -176,6 +173,7 @@ pub fn report_json(result: &MapResult, files: &[PathBuf]) -> serde_json::Value {
         "objects": r.objects,
         "pairing": r.pairing,
         "images_undecodable": r.images_undecodable,
+        "undecodable_reasons": r.undecodable_reasons,
         "messages_undecodable": r.messages_undecodable,
         "contours": r.contours,
         "contours_unplaced": r.contours_unplaced,
@@ -252,6 +250,12 @@ pub fn run(args: MapArgs) -> Result<()> {
             r.virtual_points,
             r.seconds
         );
+        for (reason, u) in &r.undecodable_reasons {
+            println!(
+                "undecodable: {} frame(s) {reason}, first: {}",
+                u.count, u.first_error
+            );
+        }
         if r.pairing.out_of_order > 0 || r.pairing.clock_jumps > 0 || !r.damage.is_empty() {
             println!(
                 "log: {} messages out of order, {} clock jumps, {} damaged places",

@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use lidarcam::contour::detect::{ContourDetector, default_model_path};
+use lidarcam::contour::detect::ContourDetector;
 use lidarcam::live::emulate::{EmulateOptions, EmulatedWorld};
 use lidarcam::live::{RunConfig, RunReport, run};
 use lidarcam::rig::Rig;
@@ -44,7 +44,7 @@ pub struct RunArgs {
     /// With --emulate: the rendered camera's frame rate (rendering is slow on a small CPU).
     #[arg(long, default_value_t = 2.0)]
     camera_fps: f64,
-    /// The contour detector's ONNX model (for --map).
+    /// The contour detector's ONNX model (for --map; default: the model built into lidarcam).
     #[arg(long)]
     model: Option<PathBuf>,
     #[arg(long)]
@@ -103,8 +103,9 @@ pub fn run_cmd(args: RunArgs) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     if config.map_dir.is_some() {
-        let model = args.model.clone().unwrap_or_else(default_model_path);
-        config.detector = Some(Arc::new(ContourDetector::load(&model)?));
+        config.detector = Some(Arc::new(ContourDetector::load_or_shipped(
+            args.model.as_deref(),
+        )?));
     }
     let report = run(&rig, config, stop)?;
     let emulated = world.map(|w| w.stop());

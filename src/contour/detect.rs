@@ -1,4 +1,5 @@
-//! The contour detector: the encoder-decoder in `models/contour.onnx`, run by tract.
+//! The contour detector: the encoder-decoder in `models/contour.onnx` (built into the
+//! binary), run by tract.
 //!
 //! Per image: resize to the model's 320x320 (bilinear), normalise, run, then thin the
 //! probability map by non-maximum suppression across the edge direction, threshold, close
@@ -21,10 +22,12 @@ pub const MODEL_SIZE: usize = 320;
 pub const MEAN: [f32; 3] = [0.5, 0.5, 0.5];
 pub const STD: [f32; 3] = [0.25, 0.25, 0.25];
 
-/// The model shipped in the repository.
-pub fn default_model_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/contour.onnx")
-}
+/// The shipped model (`models/contour.onnx`), built into the binary: a copied or installed
+/// `lidarcam` needs no file of the source tree.
+pub const SHIPPED_MODEL: &[u8] = include_bytes!("../../models/contour.onnx");
+
+/// How the shipped model is named in messages (it has no path).
+pub const SHIPPED_MODEL_NAME: &str = "<the model built into lidarcam>";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ContourError {
@@ -75,18 +78,49 @@ pub struct Detection {
 }
 
 impl ContourDetector {
+    /// Loads an ONNX model file.
     pub fn load(path: &Path) -> Result<ContourDetector, ContourError> {
-        let model_err = |e: TractError| ContourError::Model {
-            path: path.to_path_buf(),
-            message: format!("{e:#}"),
-        };
         if !path.is_file() {
             return Err(ContourError::Model {
                 path: path.to_path_buf(),
                 message: "no such file".into(),
             });
         }
-        let model = tract_onnx::onnx().model_for_path(path).map_err(model_err)?;
+        let model = tract_onnx::onnx()
+            .model_for_path(path)
+            .map_err(|e| ContourError::Model {
+                path: path.to_path_buf(),
+                message: format!("{e:#}"),
+            })?;
+        Self::from_model(model, path)
+    }
+
+    /// Loads the model built into the binary ([`SHIPPED_MODEL`]).
+    pub fn shipped() -> Result<ContourDetector, ContourError> {
+        let path = Path::new(SHIPPED_MODEL_NAME);
+        let model = tract_onnx::onnx()
+            .model_for_read(&mut std::io::Cursor::new(SHIPPED_MODEL))
+            .map_err(|e| ContourError::Model {
+                path: path.to_path_buf(),
+                message: format!("{e:#}"),
+            })?;
+        Self::from_model(model, path)
+    }
+
+    /// The model file `path` when given, else the shipped one.
+    pub fn load_or_shipped(path: Option<&Path>) -> Result<ContourDetector, ContourError> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Self::shipped(),
+        }
+    }
+
+    /// Checks and optimises a parsed model; `path` names it in errors.
+    fn from_model(model: InferenceModel, path: &Path) -> Result<ContourDetector, ContourError> {
+        let model_err = |e: TractError| ContourError::Model {
+            path: path.to_path_buf(),
+            message: format!("{e:#}"),
+        };
         // Check the declared input before pinning it: a wrong model gets a clear message.
         let fact = model.input_fact(0).map_err(model_err)?;
         let shape = fact.shape.concretize().map(|d| {

@@ -475,9 +475,11 @@ pub struct EvalReport {
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error(
-        "{0}: no images (expected DIR/images/*.png and DIR/labels/*.png, as `sim contours` writes)"
+        "{0}: no images (expected DIR/images/*.png or *.jpg and DIR/labels/<same name>.png, as `sim contours` writes)"
     )]
     Empty(std::path::PathBuf),
+    #[error(transparent)]
+    ImageFile(#[from] crate::image_decode::ImageFileError),
     #[error("{path}: {message}")]
     Image {
         path: std::path::PathBuf,
@@ -505,7 +507,11 @@ pub fn evaluate_dataset(
             message: e.to_string(),
         })?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .filter(|p| {
+            p.extension()
+                .and_then(|x| x.to_str())
+                .is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
         .collect();
     names.sort();
     if let Some(n) = limit {
@@ -514,12 +520,8 @@ pub fn evaluate_dataset(
     if names.is_empty() {
         return Err(EvalError::Empty(dir.to_path_buf()));
     }
-    let read = |p: &std::path::Path| {
-        image::open(p).map_err(|e| EvalError::Image {
-            path: p.to_path_buf(),
-            message: e.to_string(),
-        })
-    };
+    let read =
+        |p: &std::path::Path| crate::image_decode::read_image_file(p).map_err(EvalError::ImageFile);
     let ts = thresholds();
     let cts = canny_thresholds();
     let mut per_image = Vec::new();
@@ -527,9 +529,10 @@ pub fn evaluate_dataset(
     let (mut sq, mut px, mut ms) = (0.0, 0usize, 0.0);
     for name in &names {
         let img = read(name)?.to_rgb8();
+        // Labels are PNG (lossless) whatever the photo's format: labels/<stem>.png.
         let label_path = dir
             .join("labels")
-            .join(name.file_name().expect("a file name"));
+            .join(name.with_extension("png").file_name().expect("a file name"));
         let truth = read(&label_path)?.to_luma8();
         // Timed on this thread: what one frame costs the map builder.
         let t = std::time::Instant::now();

@@ -101,7 +101,12 @@ pub struct MapReport {
     /// a failed detection).
     pub frames_skipped: u64,
     pub pairing: PairingCounts,
+    /// Camera frames whose image could not be decoded (or was not the rig camera's size);
+    /// they are not counted as unpaired.
     pub images_undecodable: u64,
+    /// The same frames by reason (see [`crate::image_decode::ImageDecodeError::reason`], plus
+    /// `wrong_size`).
+    pub undecodable_reasons: BTreeMap<String, UndecodableReason>,
     pub messages_undecodable: u64,
     pub objects: Vec<MapObject>,
     pub lidar_points: usize,
@@ -115,6 +120,14 @@ pub struct MapReport {
     pub times: StageTimes,
     pub seconds: f64,
     pub truth: Option<TruthEvaluation>,
+}
+
+/// Camera frames that could not be decoded for one reason.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UndecodableReason {
+    pub count: u64,
+    /// The first such frame's topic, stamp and error.
+    pub first_error: String,
 }
 
 /// The map itself.
@@ -219,7 +232,8 @@ pub fn build_map_from(
         truth: None,
         seen: BTreeMap::new(),
         times: StageTimes::default(),
-        images_undecodable: 0,
+        image_size: (map_rig.width, map_rig.height),
+        undecodable: BTreeMap::new(),
         messages_undecodable: 0,
         frames_failed: 0,
         contours: 0,
@@ -295,8 +309,30 @@ pub fn build_map_from(
         missing.push(format!("{} (or /tf)", config.odom_topic));
     }
     let mapped = state.pairer.counts.frames - state.frames_failed;
+    let images_undecodable: u64 = state.undecodable.values().map(|r| r.count).sum();
     if mapped == 0 {
-        let reason = if missing.is_empty() {
+        let reason = if images_undecodable > 0 {
+            let why: Vec<String> = state
+                .undecodable
+                .iter()
+                .map(|(reason, r)| format!("{} {reason}, first: {}", r.count, r.first_error))
+                .collect();
+            let of = state.pairer.counts.images;
+            if images_undecodable == of {
+                format!(
+                    "no camera frame could be decoded ({images_undecodable} of {of}: {})",
+                    why.join("; ")
+                )
+            } else {
+                format!(
+                    "{images_undecodable} of {of} camera frames could not be decoded ({}), and the others could not be paired with odometry and a scan ({} without odometry, {} without a scan within {} s)",
+                    why.join("; "),
+                    state.pairer.counts.frames_without_odometry,
+                    state.pairer.counts.frames_without_scans,
+                    config.pairing.max_scan_gap_s
+                )
+            }
+        } else if missing.is_empty() {
             format!(
                 "no camera frame could be paired with odometry and a scan ({} images, {} without odometry, {} without a scan within {} s)",
                 state.pairer.counts.images,
@@ -347,7 +383,8 @@ pub fn build_map_from(
         format: reader.format(),
         frames: mapped,
         frames_skipped: counts.images - mapped,
-        images_undecodable: state.images_undecodable,
+        images_undecodable,
+        undecodable_reasons: state.undecodable,
         messages_undecodable: state.messages_undecodable,
         pairing: counts,
         lidar_points: points
@@ -429,7 +466,9 @@ struct State {
     truth: Option<DriveTruth>,
     seen: BTreeMap<String, (String, u64)>,
     times: StageTimes,
-    images_undecodable: u64,
+    /// The rig camera's width and height: frames of another size are not mapped.
+    image_size: (u32, u32),
+    undecodable: BTreeMap<String, UndecodableReason>,
     messages_undecodable: u64,
     frames_failed: u64,
     contours: u64,
@@ -452,26 +491,12 @@ impl State {
             }
         } else if msg.topic == topics.compressed {
             match decode::<CompressedImageMsg>(msg) {
-                Ok(m) => self.pairer.push_image(
-                    m.header.stamp.to_secs_f64(),
-                    ImagePayload::Compressed(m.data),
-                    out,
-                ),
+                Ok(m) => self.push_image(&msg.topic, ImagePayload::Compressed(m), out),
                 Err(_) => self.messages_undecodable += 1,
             }
         } else if msg.topic == topics.raw {
             match decode::<ImageMsg>(msg) {
-                Ok(m) => self.pairer.push_image(
-                    m.header.stamp.to_secs_f64(),
-                    ImagePayload::Raw {
-                        width: m.width,
-                        height: m.height,
-                        encoding: m.encoding,
-                        step: m.step,
-                        data: m.data,
-                    },
-                    out,
-                ),
+                Ok(m) => self.push_image(&msg.topic, ImagePayload::Raw(m), out),
                 Err(_) => self.messages_undecodable += 1,
             }
         } else if msg.topic == config.odom_topic {
@@ -520,6 +545,48 @@ impl State {
         }
     }
 
+    /// Checks a camera frame (format, encoding, headers, size) before it is paired: a frame
+    /// that cannot be decoded is counted under its reason, never as unpaired.
+    fn push_image(&mut self, topic: &str, image: ImagePayload, out: &mut Vec<PairedFrame>) {
+        let stamp = match &image {
+            ImagePayload::Compressed(m) => m.header.stamp.to_secs_f64(),
+            ImagePayload::Raw(m) => m.header.stamp.to_secs_f64(),
+        };
+        let t0 = Instant::now();
+        let checked = image.check();
+        self.times.decode_ms += t0.elapsed().as_secs_f64() * 1e3;
+        match checked {
+            Ok(size) if size == self.image_size => self.pairer.push_image(stamp, image, out),
+            Ok((w, h)) => {
+                self.pairer.count_image_not_paired();
+                self.note_undecodable(
+                    topic,
+                    stamp,
+                    "wrong_size",
+                    format!(
+                        "the frame is {w}x{h}, the rig's camera is {}x{}",
+                        self.image_size.0, self.image_size.1
+                    ),
+                );
+            }
+            Err(e) => {
+                self.pairer.count_image_not_paired();
+                self.note_undecodable(topic, stamp, e.reason(), e.to_string());
+            }
+        }
+    }
+
+    fn note_undecodable(&mut self, topic: &str, stamp: f64, reason: &str, error: String) {
+        let r = self
+            .undecodable
+            .entry(reason.to_string())
+            .or_insert_with(|| UndecodableReason {
+                count: 0,
+                first_error: format!("{topic} at {stamp:.3} s: {error}"),
+            });
+        r.count += 1;
+    }
+
     fn map_frame(
         &mut self,
         rig: &MapRig,
@@ -529,10 +596,27 @@ impl State {
         frame: PairedFrame,
     ) {
         let t0 = Instant::now();
+        let topic = match &frame.image {
+            ImagePayload::Compressed(_) => "compressed camera frame",
+            ImagePayload::Raw(_) => "raw camera frame",
+        };
+        // The headers passed `push_image`; the pixel data can still be corrupt.
         let image = match frame.image.decode() {
             Ok(i) if (i.width(), i.height()) == (rig.width, rig.height) => i,
-            _ => {
-                self.images_undecodable += 1;
+            Ok(i) => {
+                let error = format!(
+                    "the frame decodes to {}x{}, the rig's camera is {}x{}",
+                    i.width(),
+                    i.height(),
+                    rig.width,
+                    rig.height
+                );
+                self.note_undecodable(topic, frame.stamp_s, "wrong_size", error);
+                self.frames_failed += 1;
+                return;
+            }
+            Err(e) => {
+                self.note_undecodable(topic, frame.stamp_s, e.reason(), e.to_string());
                 self.frames_failed += 1;
                 return;
             }

@@ -12,7 +12,9 @@ use std::collections::VecDeque;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::geometry::Pose3;
+use crate::image_decode::{self, ImageDecodeError, RawImage};
 use crate::lidar2d::LaserScan;
+use crate::log::msgs::{CompressedImageMsg, ImageMsg};
 
 /// Bounds of the pairing.
 #[derive(Debug, Clone)]
@@ -163,63 +165,32 @@ impl PoseTrack {
     }
 }
 
-/// The camera frame as the log holds it.
+/// The camera frame as the log holds it; decoded to RGB only once it is paired.
 #[derive(Debug, Clone)]
 pub enum ImagePayload {
-    /// PNG or JPEG bytes.
-    Compressed(Vec<u8>),
-    /// Raw pixels: width, height, encoding (`rgb8`, `bgr8`, `mono8`), row step, data.
-    Raw {
-        width: u32,
-        height: u32,
-        encoding: String,
-        step: u32,
-        data: Vec<u8>,
-    },
+    /// JPEG or PNG (`format` `jpeg`, `png`, or `"bgr8; jpeg compressed bgr8"`).
+    Compressed(CompressedImageMsg),
+    /// Raw pixels in one of the encodings of [`crate::image_decode::SUPPORTED_ENCODINGS`].
+    Raw(ImageMsg),
 }
 
 impl ImagePayload {
-    /// Decodes to RGB.
-    pub fn decode(&self) -> Result<image::RgbImage, String> {
+    /// Checks the frame without converting its pixels (format, encoding, headers, size);
+    /// returns its width and height. A frame that passes can still hold corrupt pixel data.
+    pub fn check(&self) -> Result<(u32, u32), ImageDecodeError> {
         match self {
-            ImagePayload::Compressed(bytes) => image::load_from_memory(bytes)
-                .map(|i| i.to_rgb8())
-                .map_err(|e| e.to_string()),
-            ImagePayload::Raw {
-                width,
-                height,
-                encoding,
-                step,
-                data,
-            } => {
-                let (w, h, step) = (*width as usize, *height as usize, *step as usize);
-                let channels = match encoding.as_str() {
-                    "rgb8" | "bgr8" => 3,
-                    "mono8" => 1,
-                    other => {
-                        return Err(format!(
-                            "image encoding `{other}` is not supported (rgb8, bgr8, mono8 are)"
-                        ));
-                    }
-                };
-                if step < w * channels || data.len() < step * h.saturating_sub(1) + w * channels {
-                    return Err(format!(
-                        "{w}x{h} {encoding} image with step {step} needs {} bytes, has {}",
-                        step * h,
-                        data.len()
-                    ));
-                }
-                let mut out = image::RgbImage::new(*width, *height);
-                for (x, y, p) in out.enumerate_pixels_mut() {
-                    let o = y as usize * step + x as usize * channels;
-                    p.0 = match encoding.as_str() {
-                        "rgb8" => [data[o], data[o + 1], data[o + 2]],
-                        "bgr8" => [data[o + 2], data[o + 1], data[o]],
-                        _ => [data[o]; 3],
-                    };
-                }
-                Ok(out)
+            ImagePayload::Compressed(m) => image_decode::check_compressed(&m.format, &m.data),
+            ImagePayload::Raw(m) => {
+                image_decode::check_raw(&RawImage::from_msg(m)).map(|()| (m.width, m.height))
             }
+        }
+    }
+
+    /// Decodes to RGB.
+    pub fn decode(&self) -> Result<image::RgbImage, ImageDecodeError> {
+        match self {
+            ImagePayload::Compressed(m) => image_decode::decode_compressed_msg(m),
+            ImagePayload::Raw(m) => image_decode::decode_image_msg(m),
         }
     }
 }
@@ -370,6 +341,12 @@ impl Pairer {
         self.pair_ready(out, false);
     }
 
+    /// Counts a camera frame that never enters the pairing (its image cannot be decoded),
+    /// so that `images` counts every camera frame of the log.
+    pub fn count_image_not_paired(&mut self) {
+        self.counts.images += 1;
+    }
+
     /// Pairs everything still pending (the log ended).
     pub fn finish_into(&mut self, out: &mut Vec<PairedFrame>) {
         self.pair_ready(out, true);
@@ -518,7 +495,7 @@ mod tests {
                 0 => p.push_odometry(odo(t), &mut out),
                 1 => p.push_scan(0, scan(t), &mut out),
                 2 => p.push_scan(1, scan(t), &mut out),
-                _ => p.push_image(t, ImagePayload::Compressed(vec![]), &mut out),
+                _ => p.push_image(t, ImagePayload::Compressed(Default::default()), &mut out),
             }
             // Bounded by the stall bound plus what is kept for late images, of every stream
             // (50 + 2 x 5.5 + 2 Hz), however long the stream runs.
@@ -551,7 +528,7 @@ mod tests {
         }
         p.push_odometry(odo(1.7), &mut out); // late, put back in order
         assert_eq!(p.counts.out_of_order, 1);
-        p.push_image(1.9, ImagePayload::Compressed(vec![]), &mut out);
+        p.push_image(1.9, ImagePayload::Compressed(Default::default()), &mut out);
         p.push_odometry(odo(0.1), &mut out); // 1.88 s back: a jump
         assert_eq!(p.counts.clock_jumps, 1);
         // The pending image was paired (no scan: skipped and counted) before the reset.
