@@ -9,6 +9,7 @@ mod contours;
 mod detection;
 mod devices;
 mod end_to_end;
+mod images;
 mod kobuki;
 mod live;
 mod logs;
