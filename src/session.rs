@@ -97,7 +97,7 @@ pub enum SessionError {
 #[serde(deny_unknown_fields)]
 pub struct PoseFiles {
     pub index: usize,
-    /// The camera image (PNG), relative to the session directory.
+    /// The camera image (JPEG or PNG), relative to the session directory.
     pub image: String,
     /// Scan file per LiDAR name, relative to the session directory.
     pub scans: BTreeMap<String, String>,

@@ -277,3 +277,85 @@ fn a_copied_binary_runs_away_from_the_source_tree() {
         }
     }
 }
+
+#[test]
+fn intrinsics_calibrate_from_jpeg_photos() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = tempdir("images-intrinsics");
+    let (ok, _, err) = lidarcam(&[
+        "sim",
+        "intrinsics",
+        "--views",
+        "10",
+        "--seed",
+        "5",
+        "--out",
+        s(&dir),
+    ]);
+    assert!(ok, "{err}");
+    // The rendered views as a camera would save them: JPEG, quality 92.
+    let images: Vec<String> = (0..10)
+        .map(|k| {
+            let png = dir.join(format!("images/{k:02}.png"));
+            let jpg = png.with_extension("jpg");
+            let img = image::open(&png).unwrap();
+            std::fs::write(&jpg, jpeg_of(&img, 92)).unwrap();
+            jpg.display().to_string()
+        })
+        .collect();
+    let mut args = vec![
+        "calibrate",
+        "intrinsics",
+        "--board",
+        "9x6",
+        "--square",
+        "0.05",
+        "--json",
+        "--images",
+    ];
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["images_used"], 10, "{v}");
+    let truth = lidarcam::sim::checkerboard::checkerboard_camera().intrinsics;
+    for (key, t) in [("fx", truth.fx), ("fy", truth.fy)] {
+        let e = v[key].as_f64().unwrap();
+        assert!((e - t).abs() / t < 0.005, "{key} {e:.2} vs {t:.2}");
+    }
+}
+
+#[test]
+fn a_vboard_session_with_jpeg_photos_loads() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let sim = crate::common::session(3, 11);
+    let dir = tempdir("images-session");
+    lidarcam::session::Session::write(&dir, &sim.camera, &sim.lidars, &sim.poses, None).unwrap();
+    // Each photo as JPEG, under a .jpg name in the manifest.
+    let manifest_path = dir.join(lidarcam::session::MANIFEST);
+    let mut manifest = std::fs::read_to_string(&manifest_path).unwrap();
+    for pose in &sim.poses {
+        let png = format!("pose_{:03}/{}.png", pose.index, sim.camera);
+        let jpg = png.replace(".png", ".jpg");
+        let img = DynamicImage::ImageRgb8(pose.image.clone());
+        std::fs::write(dir.join(&jpg), jpeg_of(&img, 92)).unwrap();
+        std::fs::remove_file(dir.join(&png)).unwrap();
+        assert!(manifest.contains(&png), "{manifest}");
+        manifest = manifest.replace(&png, &jpg);
+    }
+    std::fs::write(&manifest_path, manifest).unwrap();
+    let session = lidarcam::session::Session::open(&dir).unwrap();
+    for (i, pose) in sim.poses.iter().enumerate() {
+        let loaded = session.load_pose(i).unwrap();
+        assert_eq!(loaded.image.dimensions(), pose.image.dimensions());
+        let mean = loaded
+            .image
+            .as_raw()
+            .iter()
+            .zip(pose.image.as_raw())
+            .map(|(a, b)| a.abs_diff(*b) as f64)
+            .sum::<f64>()
+            / pose.image.as_raw().len() as f64;
+        assert!(mean < 3.0, "pose {i}: mean difference {mean}");
+    }
+}
