@@ -63,18 +63,19 @@ impl ImageDecodeError {
     }
 }
 
-/// An image file that could not be read or decoded.
+/// An image file that could not be read or decoded. The message holds the cause (it is not
+/// also a `source`, which would print it twice in an error chain).
 #[derive(Debug, thiserror::Error)]
 pub enum ImageFileError {
-    #[error("{path}: cannot read the image: {source}")]
+    #[error("{path}: cannot read the image: {error}")]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Decode {
         path: PathBuf,
-        source: ImageDecodeError,
+        error: ImageDecodeError,
     },
 }
 
@@ -130,7 +131,7 @@ fn codec_of(data: &[u8], what: &str) -> Result<Codec, ImageDecodeError> {
 fn corrupt(codec: Codec, e: image::ImageError) -> ImageDecodeError {
     ImageDecodeError::Corrupt {
         format: codec.name(),
-        message: e.to_string(),
+        message: e.to_string().trim_end().to_string(),
     }
 }
 
@@ -146,15 +147,15 @@ fn decode_codec(codec: Codec, data: &[u8]) -> Result<DynamicImage, ImageDecodeEr
 
 /// Reads and decodes an image file (JPEG or PNG, whatever its extension says).
 pub fn read_image_file(path: &Path) -> Result<DynamicImage, ImageFileError> {
-    let data = std::fs::read(path).map_err(|source| ImageFileError::Read {
+    let data = std::fs::read(path).map_err(|error| ImageFileError::Read {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     codec_of(&data, "the file")
         .and_then(|c| decode_codec(c, &data))
-        .map_err(|source| ImageFileError::Decode {
+        .map_err(|error| ImageFileError::Decode {
             path: path.to_path_buf(),
-            source,
+            error,
         })
 }
 
@@ -756,6 +757,12 @@ mod tests {
             e.contains("notes.png") && e.contains("neither JPEG nor PNG"),
             "{e}"
         );
+        // As the CLI prints it (the whole chain): the cause once.
+        let chain = format!(
+            "{:#}",
+            anyhow::Error::from(read_image_file(&text).unwrap_err())
+        );
+        assert_eq!(chain.matches("neither JPEG nor PNG").count(), 1, "{chain}");
         let e = read_image_file(&dir.join("missing.jpg"))
             .unwrap_err()
             .to_string();
