@@ -683,7 +683,7 @@ fn accuracy_seed(b: &Bench, seed: u64, min_frames: usize) -> Res<SeedResult> {
         &log,
         &source,
         &MapConfig {
-            odom_topic: "/sim/ground_truth/odom".into(),
+            odom_topic: Some("/sim/ground_truth/odom".into()),
             ..MapConfig::default()
         },
         &mut |_| {},

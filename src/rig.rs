@@ -98,6 +98,21 @@ pub struct BaseSpec {
     /// serial line itself. Default: 0.001 (the FTDI latency timer the Kobuki's udev rule sets).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub latency_s: Option<f64>,
+    /// Odometry topic (`nav_msgs/Odometry`), as the driver names it. Default: `/odom`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub odom_topic: Option<String>,
+}
+
+/// The odometry topic of a rig without a `[base]` or without `odom_topic` (kobuki_node's).
+pub const DEFAULT_ODOM_TOPIC: &str = "/odom";
+
+impl BaseSpec {
+    /// The odometry topic: the rig's `odom_topic`, or [`DEFAULT_ODOM_TOPIC`].
+    pub fn odom_topic(&self) -> String {
+        self.odom_topic
+            .clone()
+            .unwrap_or_else(|| DEFAULT_ODOM_TOPIC.to_string())
+    }
 }
 
 /// A 2D LiDAR on the rig.
@@ -121,6 +136,10 @@ pub struct Lidar2dSpec {
     pub height_m: f64,
     /// Pose of the LiDAR on the base (nominal until calibrated).
     pub base_from_lidar: PoseRecord,
+    /// Scan topic (`sensor_msgs/LaserScan`), as the driver names it (`/scan`, `/scan_front`).
+    /// Default: `/<name>/scan`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topic: Option<String>,
     /// Result of a LiDAR-to-camera calibration, when one was made.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub calibration: Option<LidarCalibration>,
@@ -173,6 +192,40 @@ pub struct CameraSpec {
     /// arrival time). Default: 0 for an image folder, one frame period for a V4L2 device.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub latency_s: Option<f64>,
+    /// Image topic as `ros2 topic list` shows it: the raw one (`/camera/color/image_raw`) or
+    /// its `/compressed` sibling (`/usb_cam/image_raw/compressed`); either names both (see
+    /// [`CameraSpec::topics`]). Default: `/<name>/image_raw`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topic: Option<String>,
+}
+
+/// The two topics of one camera, as image_transport names them: raw `sensor_msgs/Image` on
+/// `raw`, `sensor_msgs/CompressedImage` on `compressed` (`raw` + `/compressed`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CameraTopics {
+    pub raw: String,
+    pub compressed: String,
+}
+
+impl CameraTopics {
+    /// From either topic of the pair.
+    pub fn from_topic(topic: &str) -> CameraTopics {
+        match topic.strip_suffix("/compressed") {
+            Some(raw) => CameraTopics {
+                raw: raw.to_string(),
+                compressed: topic.to_string(),
+            },
+            None => CameraTopics {
+                raw: topic.to_string(),
+                compressed: format!("{topic}/compressed"),
+            },
+        }
+    }
+
+    /// Whether `topic` is one of the pair.
+    pub fn contains(&self, topic: &str) -> bool {
+        topic == self.raw || topic == self.compressed
+    }
 }
 
 impl CameraSpec {
@@ -186,6 +239,15 @@ impl CameraSpec {
     pub fn model(&self) -> Option<PinholeCamera> {
         self.intrinsics
             .map(|i| PinholeCamera::new(self.width, self.height, i))
+    }
+
+    /// The camera's image topics: from the rig's `topic`, or `/<name>/image_raw` and
+    /// `/<name>/image_raw/compressed`.
+    pub fn topics(&self) -> CameraTopics {
+        match &self.topic {
+            Some(t) => CameraTopics::from_topic(t),
+            None => CameraTopics::from_topic(&format!("/{}/image_raw", self.name)),
+        }
     }
 }
 
@@ -202,6 +264,10 @@ pub struct Lidar3dSpec {
     /// Nominal mounting on the base, if known (the calibration does not use it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub base_from_lidar: Option<PoseRecord>,
+    /// Point cloud topic (`sensor_msgs/PointCloud2`), as the driver names it
+    /// (`/livox/lidar`, `/velodyne_points`). Default: `/<name>/points`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topic: Option<String>,
     /// Result of a checkerboard calibration to a camera, when one was made.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub calibration: Option<Lidar3dCalibration>,
@@ -279,6 +345,46 @@ fn line_of_key(src: &str, key: &str, nth: usize) -> usize {
         .nth(nth)
         .map(|(i, _)| i + 1)
         .unwrap_or(1)
+}
+
+/// The line (1-based) of the first `key = "value"` in a TOML source (inline tables too), or
+/// of the first `key = ...` when the value is not found as written.
+fn line_of_value(src: &str, key: &str, value: &str) -> usize {
+    find_value_line(src, key, value, 0).unwrap_or_else(|| line_of_key(src, key, 0))
+}
+
+/// As [`line_of_value`], searching from line `after` + 1 on, without the fallback.
+fn find_value_line(src: &str, key: &str, value: &str, after: usize) -> Option<usize> {
+    let quoted = toml::Value::String(value.to_string()).to_string();
+    src.lines()
+        .enumerate()
+        .skip(after)
+        .find(|(_, l)| {
+            l.split([',', '{']).any(|part| {
+                part.trim_start()
+                    .strip_prefix(key)
+                    .and_then(|rest| rest.trim_start().strip_prefix('='))
+                    .is_some_and(|v| v.trim().trim_end_matches('}').trim() == quoted)
+            })
+        })
+        .map(|(i, _)| i + 1)
+}
+
+/// Why a topic name cannot be one a ROS driver publishes, if it cannot (ROS name rules:
+/// absolute as logs store it, parts of letters, digits and `_`).
+fn topic_problem(topic: &str) -> Option<String> {
+    if !topic.starts_with('/') {
+        return Some(format!(
+            "topic `{topic}` must be absolute (start with `/`), as logs store it"
+        ));
+    }
+    if topic.len() < 2 || topic.ends_with('/') || topic.contains("//") {
+        return Some(format!("topic `{topic}` has an empty name part"));
+    }
+    topic
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '/')))
+        .map(|c| format!("topic `{topic}` has `{c}`; ROS names use letters, digits, `_` and `/`"))
 }
 
 impl Rig {
@@ -387,6 +493,63 @@ impl Rig {
                 }
             }
         }
+        // Topics: well formed, and no two sensors on one topic.
+        let given = self
+            .lidars
+            .iter()
+            .filter_map(|l| l.topic.as_ref().map(|t| ("topic", t)))
+            .chain(
+                self.cameras
+                    .iter()
+                    .filter_map(|c| c.topic.as_ref().map(|t| ("topic", t))),
+            )
+            .chain(
+                self.lidar3d
+                    .iter()
+                    .filter_map(|l| l.topic.as_ref().map(|t| ("topic", t))),
+            )
+            .chain(
+                self.base
+                    .iter()
+                    .filter_map(|b| b.odom_topic.as_ref().map(|t| ("odom_topic", t))),
+            );
+        for (key, topic) in given {
+            if let Some(reason) = topic_problem(topic) {
+                return Err(RigError::Invalid {
+                    path: path.into(),
+                    key: key.into(),
+                    line: line_of_value(src, key, topic),
+                    reason,
+                });
+            }
+        }
+        let all = self.topics();
+        for (i, (key, topic)) in all.iter().enumerate() {
+            if let Some((other, _)) = all[..i].iter().find(|(k, t)| t == topic && k != key) {
+                // The later sensor's line: where it names the topic (either of a camera's
+                // pair) after its `name`, else its `name` (its topic is the default).
+                let (table, rest) = key.split_once('.').unwrap_or((key, ""));
+                let (sensor, bare) = rest.rsplit_once('.').unwrap_or(("", rest));
+                let start = if table == "base" {
+                    line_of_key(src, "base", 0)
+                } else {
+                    find_value_line(src, "name", sensor, 0).unwrap_or(1)
+                };
+                let pair = CameraTopics::from_topic(topic);
+                let line = [topic.as_str(), pair.raw.as_str(), pair.compressed.as_str()]
+                    .iter()
+                    .find_map(|t| find_value_line(src, bare, t, start - 1))
+                    .unwrap_or(start);
+                return Err(RigError::Invalid {
+                    path: path.into(),
+                    key: key.clone(),
+                    line,
+                    reason: format!(
+                        "topic `{topic}` is also `{other}`'s; each sensor needs its own"
+                    ),
+                });
+            }
+        }
         if let Some(b) = &self.checkerboard
             && (b.inner_cols < 2 || b.inner_rows < 2 || b.margin_m < 0.0)
         {
@@ -404,6 +567,32 @@ impl Rig {
                 .map_err(|(key, reason)| invalid(&format!("vboard.{key}"), 0, reason))?;
         }
         Ok(())
+    }
+
+    /// The odometry topic: the base's `odom_topic`, or [`DEFAULT_ODOM_TOPIC`].
+    pub fn odom_topic(&self) -> String {
+        self.base
+            .as_ref()
+            .map_or_else(|| DEFAULT_ODOM_TOPIC.to_string(), BaseSpec::odom_topic)
+    }
+
+    /// Every topic the rig names or defaults to, with the key that names it (for messages):
+    /// `(key, topic)`, a camera once per topic of its pair.
+    pub fn topics(&self) -> Vec<(String, String)> {
+        let mut out = Vec::new();
+        for l in &self.lidars {
+            out.push((format!("lidar2d.{}.topic", l.name), l.topic()));
+        }
+        for c in &self.cameras {
+            let t = c.topics();
+            out.push((format!("camera.{}.topic", c.name), t.raw));
+            out.push((format!("camera.{}.topic", c.name), t.compressed));
+        }
+        if let Some(l) = &self.lidar3d {
+            out.push((format!("lidar3d.{}.topic", l.name), l.topic()));
+        }
+        out.push(("base.odom_topic".to_string(), self.odom_topic()));
+        out
     }
 
     fn names<'a>(it: impl Iterator<Item = &'a String>) -> String {
@@ -442,6 +631,22 @@ impl Lidar2dSpec {
         self.base_from_lidar
             .to_pose()
             .expect("checked when the rig was loaded")
+    }
+
+    /// The scan topic: the rig's `topic`, or `/<name>/scan`.
+    pub fn topic(&self) -> String {
+        self.topic
+            .clone()
+            .unwrap_or_else(|| format!("/{}/scan", self.name))
+    }
+}
+
+impl Lidar3dSpec {
+    /// The point cloud topic: the rig's `topic`, or `/<name>/points`.
+    pub fn topic(&self) -> String {
+        self.topic
+            .clone()
+            .unwrap_or_else(|| format!("/{}/points", self.name))
     }
 }
 
@@ -524,6 +729,125 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(msg.contains("vboard.top_width_m"), "{msg}");
+    }
+
+    #[test]
+    fn topics_default_to_the_sensor_names() {
+        let rig = default_rig();
+        let p = Path::new("x");
+        assert_eq!(
+            rig.lidar("lidar_low", p).unwrap().topic(),
+            "/lidar_low/scan"
+        );
+        let t = rig.camera("camera", p).unwrap().topics();
+        assert_eq!(t.raw, "/camera/image_raw");
+        assert_eq!(t.compressed, "/camera/image_raw/compressed");
+        assert_eq!(rig.odom_topic(), "/odom");
+        let no_base = Rig {
+            base: None,
+            ..rig.clone()
+        };
+        assert_eq!(no_base.odom_topic(), "/odom");
+    }
+
+    /// The default rig with each sensor's topic set as a real driver names it.
+    fn renamed(camera_topic: &str) -> String {
+        DEFAULT_RIG_TOML
+            .replacen(
+                "heading = \"gyro\"",
+                "heading = \"gyro\"\nodom_topic = \"/kobuki/odom\"",
+                1,
+            )
+            .replacen(
+                "height_m = 0.12",
+                "height_m = 0.12\ntopic = \"/scan_front\"",
+                1,
+            )
+            .replacen("height_m = 0.42", "height_m = 0.42\ntopic = \"/scan\"", 1)
+            .replacen(
+                "height = 480",
+                &format!("height = 480\ntopic = \"{camera_topic}\""),
+                1,
+            )
+    }
+
+    #[test]
+    fn topics_as_the_rig_names_them() {
+        let p = Path::new("x");
+        for given in ["/usb_cam/image_raw/compressed", "/usb_cam/image_raw"] {
+            let rig = Rig::from_toml_str(&renamed(given), p).unwrap();
+            assert_eq!(rig.lidar("lidar_low", p).unwrap().topic(), "/scan_front");
+            assert_eq!(rig.lidar("lidar_high", p).unwrap().topic(), "/scan");
+            assert_eq!(rig.odom_topic(), "/kobuki/odom");
+            let t = rig.camera("camera", p).unwrap().topics();
+            assert_eq!(
+                t,
+                CameraTopics {
+                    raw: "/usb_cam/image_raw".into(),
+                    compressed: "/usb_cam/image_raw/compressed".into()
+                },
+                "{given}"
+            );
+            assert!(t.contains(given));
+            // The topics survive a save and load.
+            let text = toml::to_string(&rig).unwrap();
+            assert_eq!(Rig::from_toml_str(&text, p).unwrap(), rig);
+        }
+    }
+
+    #[test]
+    fn bad_or_shared_topics_name_key_and_line() {
+        let line_of =
+            |src: &str, needle: &str| src.lines().position(|l| l.contains(needle)).unwrap() + 1;
+        for (bad, why) in [
+            ("scan", "absolute"),
+            ("/scan/", "empty name part"),
+            ("/scan front", "has ` `"),
+        ] {
+            let src = renamed("/cam/image_raw").replacen("\"/scan\"", &format!("\"{bad}\""), 1);
+            let err = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err();
+            let msg = err.to_string();
+            assert!(msg.contains(why), "{msg}");
+            let want = line_of(&src, &format!("topic = \"{bad}\""));
+            assert!(
+                matches!(&err, RigError::Invalid { key, line, .. } if key == "topic" && *line == want),
+                "{msg} (want line {want})"
+            );
+        }
+        // Two LiDARs on one topic: the second one's line.
+        let src = renamed("/cam/image_raw").replacen("\"/scan_front\"", "\"/scan\"", 1);
+        let err = Rig::from_toml_str(&src, Path::new("rig.toml")).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("`/scan`") && msg.contains("lidar2d.lidar_low.topic"),
+            "{msg}"
+        );
+        let second = src.match_indices("topic = \"/scan\"").nth(1).unwrap().0;
+        let want = src[..second].lines().count() + 1;
+        assert!(
+            msg.contains(&format!("line {want}")),
+            "{msg} (want line {want})"
+        );
+        // A camera whose compressed topic is a LiDAR's default one is refused too.
+        let src = DEFAULT_RIG_TOML.replacen(
+            "height = 480",
+            "height = 480\ntopic = \"/lidar_low/scan/compressed\"",
+            1,
+        );
+        let msg = Rig::from_toml_str(&src, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("`/lidar_low/scan`"), "{msg}");
+        assert!(
+            msg.contains(&format!("line {}", line_of(&src, "topic = "))),
+            "{msg}"
+        );
+        // An unknown key next to the topics is still refused.
+        let src = renamed("/cam/image_raw").replacen("topic = \"/scan\"", "topics = \"/scan\"", 1);
+        let msg = Rig::from_toml_str(&src, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("topics"), "{msg}");
     }
 
     #[test]

@@ -16,8 +16,9 @@ pub struct MapArgs {
     /// A calibrated rig (as `calibrate vboard` writes it).
     #[arg(long)]
     pub rig: PathBuf,
-    /// An MCAP log or a ROS 1 bag with the rig's topics (`/<lidar>/scan`,
-    /// `/<camera>/image_raw/compressed` or `/<camera>/image_raw`, `/odom` or `/tf`).
+    /// An MCAP log or a ROS 1 bag with the rig's topics (each sensor's `topic`, by default
+    /// `/<lidar>/scan`, `/<camera>/image_raw/compressed` or `/<camera>/image_raw`; the base's
+    /// `odom_topic`, by default `/odom`, or `/tf`).
     #[arg(long)]
     pub log: PathBuf,
     /// Where to write map.ply, map.pcd, objects.csv, objects.json, map.mcap and overview.png.
@@ -35,9 +36,10 @@ pub struct MapArgs {
     /// Largest gap between an image and the middle of a scan's sweep, seconds.
     #[arg(long, default_value_t = 0.12)]
     pub max_scan_gap: f64,
-    /// Odometry topic (nav_msgs/msg/Odometry); `/tf` stands in when the log has none.
-    #[arg(long, default_value = "/odom")]
-    pub odom_topic: String,
+    /// Odometry topic (nav_msgs/msg/Odometry), instead of the rig's `odom_topic` (default
+    /// `/odom`); `/tf` stands in when the log has none.
+    #[arg(long)]
+    pub odom_topic: Option<String>,
     /// Map only the first N frames.
     #[arg(long)]
     pub max_frames: Option<usize>,

@@ -102,6 +102,7 @@ impl EmulatedWorld {
             port: None,
             heading: None,
             latency_s: None,
+            odom_topic: None,
         });
         let base_link = link_dir.join("base");
         let mut kc = KobukiEmulatorConfig::new(&base_link);

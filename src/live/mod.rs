@@ -647,13 +647,27 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
     let mut reports: Vec<Shared> = Vec::new();
     let mut threads = Vec::new();
     let mut lidar_index = Vec::new();
+    // Each device's topic as the rig names it (every device here came from the rig).
+    let lidar_topic = |name: &str| {
+        rig.lidars
+            .iter()
+            .find(|l| l.name == name)
+            .map_or_else(|| format!("/{name}/scan"), |l| l.topic())
+    };
+    let camera_topic = |name: &str| {
+        rig.cameras.iter().find(|c| c.name == name).map_or_else(
+            || format!("/{name}/image_raw/compressed"),
+            |c| c.topics().compressed,
+        )
+    };
+    let odom_topic = rig.odom_topic();
     for (name, port, c, lidar, mode) in lidars {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
             name: name.clone(),
             kind: "lidar".into(),
             source: port,
-            topic: format!("/{name}/scan"),
+            topic: lidar_topic(&name),
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -672,7 +686,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             name: "base".into(),
             kind: "base".into(),
             source: port,
-            topic: "/odom".into(),
+            topic: odom_topic.clone(),
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -690,7 +704,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             name: name.clone(),
             kind: "camera".into(),
             source: source.describe(),
-            topic: format!("/{name}/image_raw/compressed"),
+            topic: camera_topic(&name),
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -746,7 +760,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                     odometry_msg(r.stamp_s, &pose, o.v_m_s, o.w_rad_s, [0.0; 6], [0.0; 6]);
                 msg.pose.covariance = o.ros_pose_covariance();
                 msg.twist.covariance = o.ros_twist_covariance();
-                sink.put("/odom", r.stamp_s, &msg);
+                sink.put(&odom_topic, r.stamp_s, &msg);
                 sink.put("/tf", r.stamp_s, &odom_tf(r.stamp_s, &pose));
                 if let Some((track, unix_at_epoch)) = &truth {
                     let (x, y, yaw) = track.at(r.stamp_s - unix_at_epoch);

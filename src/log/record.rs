@@ -300,7 +300,7 @@ pub fn record(
             message: format!("{source}: {e}"),
         })?;
         cameras.push((
-            cam.name.clone(),
+            cam.topics().compressed,
             cam.frame_id(),
             files,
             cam.fps.unwrap_or(10.0),
@@ -319,10 +319,15 @@ pub fn record(
     let mut reports = Vec::new();
     for (i, (name, port, lidar, mode)) in lidars.into_iter().enumerate() {
         let stats = Arc::new(Mutex::new((DriverStats::default(), None)));
+        let topic = rig
+            .lidars
+            .iter()
+            .find(|l| l.name == name)
+            .map_or_else(|| format!("/{name}/scan"), |l| l.topic());
         reports.push(LidarReport {
             name: name.clone(),
             port,
-            topic: format!("/{name}/scan"),
+            topic,
             serial: lidar.info().serial_hex(),
             model: lidar.info().model_name(),
             mode: mode.name.clone(),
@@ -340,8 +345,8 @@ pub fn record(
         ));
     }
     let mut camera_topics = Vec::new();
-    for (i, (name, frame_id, files, fps)) in cameras.into_iter().enumerate() {
-        camera_topics.push(format!("/{name}/image_raw/compressed"));
+    for (i, (topic, frame_id, files, fps)) in cameras.into_iter().enumerate() {
+        camera_topics.push(topic);
         let (tx, stop) = (tx.clone(), stop.clone());
         std::thread::spawn(move || camera_thread(i, frame_id, files, fps, tx, stop));
     }

@@ -48,9 +48,10 @@ pub struct MapConfig {
     pub voxel_m: f64,
     /// An object must be seen in this many frames to be kept.
     pub min_frames: usize,
-    /// Odometry topic (`nav_msgs/msg/Odometry`); without it in the log, `/tf` (odom to
-    /// base_link) stands in.
-    pub odom_topic: String,
+    /// Odometry topic (`nav_msgs/msg/Odometry`) instead of the rig's (its base's
+    /// `odom_topic`, default `/odom`); without it in the log, `/tf` (odom to base_link)
+    /// stands in.
+    pub odom_topic: Option<String>,
     /// Stop after this many frames (a quick look at a long log).
     pub max_frames: Option<usize>,
     /// Write every `n`-th frame with its contours and projected hits into this folder.
@@ -64,7 +65,7 @@ impl Default for MapConfig {
             frame: FrameConfig::default(),
             voxel_m: 0.02,
             min_frames: 3,
-            odom_topic: "/odom".into(),
+            odom_topic: None,
             max_frames: None,
             frames_dir: None,
         }
@@ -148,6 +149,7 @@ struct Topics {
     scans: Vec<String>,
     compressed: String,
     raw: String,
+    odom: String,
 }
 
 /// Builds the map of a log.
@@ -190,14 +192,32 @@ pub fn build_map_from(
             topics: "(not read)".into(),
         }
     })?;
+    // The rig names the topics (or defaults them); MapRig came from the same rig, so its
+    // sensors are there.
+    let camera_topics = rig
+        .cameras
+        .iter()
+        .find(|c| c.name == map_rig.camera_name)
+        .map(|c| c.topics())
+        .expect("MapRig's camera is the rig's");
     let topics = Topics {
         scans: map_rig
             .lidars
             .iter()
-            .map(|l| format!("/{}/scan", l.name))
+            .map(|l| {
+                rig.lidars
+                    .iter()
+                    .find(|s| s.name == l.name)
+                    .map(|s| s.topic())
+                    .expect("MapRig's LiDARs are the rig's")
+            })
             .collect(),
-        compressed: format!("/{}/image_raw/compressed", map_rig.camera_name),
-        raw: format!("/{}/image_raw", map_rig.camera_name),
+        compressed: camera_topics.compressed,
+        raw: camera_topics.raw,
+        odom: config
+            .odom_topic
+            .clone()
+            .unwrap_or_else(|| rig.odom_topic()),
     };
     let noise: Vec<f64> = map_rig
         .lidars
@@ -236,7 +256,7 @@ pub fn build_map_from(
             .entry(msg.topic.clone())
             .or_insert_with(|| (msg.type_name.clone(), 0));
         e.1 += 1;
-        state.route(&msg, &topics, config, &mut frames_out);
+        state.route(&msg, &topics, &mut frames_out);
         for frame in frames_out.drain(..) {
             if config
                 .max_frames
@@ -291,8 +311,8 @@ pub fn build_map_from(
     if !has(&topics.compressed) && !has(&topics.raw) {
         missing.push(format!("{} (or {})", topics.compressed, topics.raw));
     }
-    if !has(&config.odom_topic) && !has("/tf") {
-        missing.push(format!("{} (or /tf)", config.odom_topic));
+    if !has(&topics.odom) && !has("/tf") {
+        missing.push(format!("{} (or /tf)", topics.odom));
     }
     let mapped = state.pairer.counts.frames - state.frames_failed;
     if mapped == 0 {
@@ -438,13 +458,7 @@ struct State {
 }
 
 impl State {
-    fn route(
-        &mut self,
-        msg: &LogMessage,
-        topics: &Topics,
-        config: &MapConfig,
-        out: &mut Vec<PairedFrame>,
-    ) {
+    fn route(&mut self, msg: &LogMessage, topics: &Topics, out: &mut Vec<PairedFrame>) {
         if let Some(l) = topics.scans.iter().position(|t| *t == msg.topic) {
             match decode_scan(msg) {
                 Some(Ok(scan)) => self.pairer.push_scan(l, scan, out),
@@ -474,7 +488,7 @@ impl State {
                 ),
                 Err(_) => self.messages_undecodable += 1,
             }
-        } else if msg.topic == config.odom_topic {
+        } else if msg.topic == topics.odom {
             match decode::<OdometryMsg>(msg) {
                 Ok(m) => {
                     self.odom_from_topic = true;

@@ -3,10 +3,13 @@
 //! `lidarcam record`, plus odometry and the ground truth.
 //!
 //! Topics:
-//! - `/<lidar>/scan` (`sensor_msgs/msg/LaserScan`): clockwise revolutions, each ray cast from
-//!   the pose at its own time (the driver's convention: `ranges[0]` measured last);
-//! - `/<camera>/image_raw/compressed` (`sensor_msgs/msg/CompressedImage`, PNG);
-//! - `/odom` (`nav_msgs/msg/Odometry`, 50 Hz): wheel odometry with scale and heading drift;
+//! - `/<lidar>/scan` or the LiDAR's `topic` (`sensor_msgs/msg/LaserScan`): clockwise
+//!   revolutions, each ray cast from the pose at its own time (the driver's convention:
+//!   `ranges[0]` measured last);
+//! - `/<camera>/image_raw/compressed` or the compressed one of the camera's `topic`
+//!   (`sensor_msgs/msg/CompressedImage`, PNG);
+//! - `/odom` or the base's `odom_topic` (`nav_msgs/msg/Odometry`, 50 Hz): wheel odometry with
+//!   scale and heading drift;
 //! - `/tf` (odom to base_link, from the odometry) and `/tf_static` (the rig);
 //! - `/sim/ground_truth/odom` (`nav_msgs/msg/Odometry`): the true pose;
 //! - `/sim/truth` (JSON, once): the objects with their true sizes and poses, the seed.
@@ -340,7 +343,7 @@ pub fn simulate_drive(
             let pose = l.base_from_lidar.to_pose().ok()?;
             Some(LidarState {
                 name: l.name.clone(),
-                topic: format!("/{}/scan", l.name),
+                topic: l.topic(),
                 base_from_lidar: pose,
                 spec: l.model.spec(),
                 next_start: rng.random::<f64>() / l.model.spec().scan_rate_hz,
@@ -351,8 +354,9 @@ pub fn simulate_drive(
     let camera = rig.cameras.first().and_then(|c| {
         let model = c.model()?;
         let pose = c.base_from_camera.to_pose().ok()?;
-        Some((c.name.clone(), c.frame_id(), model, pose))
+        Some((c.topics().compressed, c.frame_id(), model, pose))
     });
+    let odom_topic = rig.odom_topic();
     let render_options = RenderOptions {
         samples_per_side: config.samples_per_side,
         ..RenderOptions::default()
@@ -394,7 +398,7 @@ pub fn simulate_drive(
             }
         }
         // Camera frames.
-        if let Some((name, frame_id, model, base_from_camera)) = &camera
+        if let Some((topic, frame_id, model, base_from_camera)) = &camera
             && t + 1e-9 >= next_frame
         {
             next_frame += 1.0 / config.camera_fps;
@@ -415,11 +419,7 @@ pub fn simulate_drive(
                 format: "png".into(),
                 data: png,
             };
-            log.write(
-                &format!("/{name}/image_raw/compressed"),
-                nanos(t0 + t),
-                &msg,
-            )?;
+            log.write(topic, nanos(t0 + t), &msg)?;
             images += 1;
         }
         // Odometry and its transform.
@@ -440,7 +440,7 @@ pub fn simulate_drive(
         );
         let var = [1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-3];
         log.write(
-            "/odom",
+            &odom_topic,
             nanos(t0 + t),
             &odometry_msg(t0 + t, &odom_pose, v_odo, w_odo, var, [1e-4; 6]),
         )?;
