@@ -188,6 +188,34 @@ pub struct CompressedImageMsg {
     pub data: Vec<u8>,
 }
 
+/// `sensor_msgs/RegionOfInterest`: a window of the image (all zero: the full image).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RegionOfInterestMsg {
+    pub x_offset: u32,
+    pub y_offset: u32,
+    pub height: u32,
+    pub width: u32,
+    pub do_rectify: bool,
+}
+
+/// `sensor_msgs/CameraInfo`: a camera's calibration as drivers publish it beside the images
+/// (`d`, `k`, `r`, `p` are ROS 1's `D`, `K`, `R`, `P`; `k` and `r` row-major 3x3, `p` 3x4).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CameraInfoMsg {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    /// `plumb_bob` (`d` = k1 k2 p1 p2 k3), `rational_polynomial` (8 values) or `equidistant`.
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+    pub binning_x: u32,
+    pub binning_y: u32,
+    pub roi: RegionOfInterestMsg,
+}
+
 /// `geometry_msgs/Transform`: translation `[x, y, z]` and rotation quaternion `[x, y, z, w]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TransformMsg {
@@ -583,6 +611,42 @@ macro_rules! twist {
     };
 }
 
+macro_rules! camera_info1 {
+    () => {
+        "Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] D\n\
+         float64[9]  K\nfloat64[9]  R\nfloat64[12] P\nuint32 binning_x\nuint32 binning_y\n\
+         RegionOfInterest roi\n"
+    };
+}
+macro_rules! camera_info2 {
+    () => {
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\n\
+         float64[] d\nfloat64[9]  k\nfloat64[9]  r\nfloat64[12] p\nuint32 binning_x\n\
+         uint32 binning_y\nRegionOfInterest roi\n"
+    };
+}
+macro_rules! region_of_interest {
+    () => {
+        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n"
+    };
+}
+
+const CAMERA_INFO_ROS1: &str = concat!(
+    camera_info1!(),
+    dep!("std_msgs/Header"),
+    header1!(),
+    dep!("sensor_msgs/RegionOfInterest"),
+    region_of_interest!()
+);
+const CAMERA_INFO_ROS2: &str = concat!(
+    camera_info2!(),
+    dep!("sensor_msgs/RegionOfInterest"),
+    region_of_interest!(),
+    dep!("std_msgs/Header"),
+    header2!(),
+    dep!("builtin_interfaces/Time"),
+    time2!()
+);
 const LASER_SCAN_ROS1: &str = concat!(
     "Header header\n",
     scan_fields!(),
@@ -1007,6 +1071,11 @@ impl Enc {
         }
     }
 
+    fn f64_seq(&mut self, v: &[f64]) {
+        self.len(v.len());
+        self.f64s(v);
+    }
+
     /// A sequence count or string length.
     fn len(&mut self, n: usize) {
         let n = u32::try_from(n).expect("ROS strings and sequences hold at most u32::MAX elements");
@@ -1195,6 +1264,8 @@ impl<'a> Dec<'a> {
     /// Reads a count or length and refuses it unless `count * elem_size` bytes are left, so an
     /// absurd count never reaches an allocation.
     fn count(&mut self, field: &str, part: Part, elem_size: usize) -> Result<usize, MsgError> {
+        // Errors point at the count itself, after any CDR padding before it.
+        self.align(4, field)?;
         let at = self.pos;
         let count = self.u32_part(field, part)? as usize;
         let left = self.left();
@@ -1242,6 +1313,15 @@ impl<'a> Dec<'a> {
         let mut out = Vec::with_capacity(n);
         for _ in 0..n {
             out.push(self.f32(field)?);
+        }
+        Ok(out)
+    }
+
+    fn f64_seq(&mut self, field: &str) -> Result<Vec<f64>, MsgError> {
+        let n = self.count(field, Part::Count, 8)?;
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            out.push(self.f64(field)?);
         }
         Ok(out)
     }
@@ -1373,6 +1453,48 @@ impl CompressedImageMsg {
             header: d.header()?,
             format: d.string("format")?,
             data: d.u8_seq("data")?,
+        })
+    }
+}
+
+impl CameraInfoMsg {
+    fn encode(&self, e: &mut Enc, seq: u32) {
+        e.header(&self.header, seq);
+        e.u32(self.height);
+        e.u32(self.width);
+        e.string(&self.distortion_model);
+        e.f64_seq(&self.d);
+        e.f64s(&self.k);
+        e.f64s(&self.r);
+        e.f64s(&self.p);
+        e.u32(self.binning_x);
+        e.u32(self.binning_y);
+        e.u32(self.roi.x_offset);
+        e.u32(self.roi.y_offset);
+        e.u32(self.roi.height);
+        e.u32(self.roi.width);
+        e.bool(self.roi.do_rectify);
+    }
+
+    fn decode(d: &mut Dec<'_>) -> Result<Self, MsgError> {
+        Ok(Self {
+            header: d.header()?,
+            height: d.u32("height")?,
+            width: d.u32("width")?,
+            distortion_model: d.string("distortion_model")?,
+            d: d.f64_seq("d")?,
+            k: d.f64s("k")?,
+            r: d.f64s("r")?,
+            p: d.f64s("p")?,
+            binning_x: d.u32("binning_x")?,
+            binning_y: d.u32("binning_y")?,
+            roi: RegionOfInterestMsg {
+                x_offset: d.u32("roi.x_offset")?,
+                y_offset: d.u32("roi.y_offset")?,
+                height: d.u32("roi.height")?,
+                width: d.u32("roi.width")?,
+                do_rectify: d.bool("roi.do_rectify")?,
+            },
         })
     }
 }
@@ -1744,6 +1866,15 @@ ros_message!(
     COMPRESSED_IMAGE_ROS1
 );
 ros_message!(
+    CameraInfoMsg,
+    "CameraInfo",
+    "sensor_msgs/msg/CameraInfo",
+    "sensor_msgs/CameraInfo",
+    "c9a58c1b0b154e0e6da7578cb991d214",
+    CAMERA_INFO_ROS2,
+    CAMERA_INFO_ROS1
+);
+ros_message!(
     TransformStampedMsg,
     "TransformStamped",
     "geometry_msgs/msg/TransformStamped",
@@ -1865,6 +1996,31 @@ mod tests {
         }
     }
 
+    /// What a calibrated 640x480 camera publishes (plumb_bob, numbers of a real calibration).
+    fn camera_info() -> CameraInfoMsg {
+        CameraInfoMsg {
+            header: header("usb_cam"),
+            height: 480,
+            width: 640,
+            distortion_model: "plumb_bob".into(),
+            d: vec![-0.059, 0.021, 0.0005, -0.0004, 0.0],
+            k: [503.2, 0.0, 318.9, 0.0, 502.7, 241.3, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                498.1, 0.0, 319.0, 0.0, 0.0, 499.5, 241.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            binning_x: 1,
+            binning_y: 2,
+            roi: RegionOfInterestMsg {
+                x_offset: 3,
+                y_offset: 4,
+                height: 100,
+                width: 200,
+                do_rectify: true,
+            },
+        }
+    }
+
     fn transform(i: u32) -> TransformStampedMsg {
         TransformStampedMsg {
             header: header("odom"),
@@ -1942,6 +2098,43 @@ mod tests {
         check(&TfMessage::default());
         check(&odom());
         check(&LaserScanMsg::default());
+        check(&camera_info());
+        check(&CameraInfoMsg::default());
+    }
+
+    /// CameraInfo's layout worked out from the rules: where each field lands, in both formats.
+    #[test]
+    fn camera_info_layout() {
+        let m = camera_info();
+        // CDR: header "usb_cam" (stamp rel 0..8, length at 8, "usb_cam\0" 12..20), height at
+        // 20, width 24, "plumb_bob\0" length at 28 and bytes 32..42, `d` count at 44 (aligned
+        // to 4), its first float64 at 48 (aligned to 8).
+        let b = m.to_cdr();
+        let at = |rel: usize| 4 + rel;
+        assert_eq!(&b[at(20)..at(28)], &[0xe0, 1, 0, 0, 0x80, 2, 0, 0]);
+        assert_eq!(&b[at(28)..at(32)], &10u32.to_le_bytes());
+        assert_eq!(&b[at(32)..at(42)], b"plumb_bob\0");
+        assert_eq!(&b[at(44)..at(48)], &5u32.to_le_bytes());
+        assert_eq!(&b[at(48)..at(56)], &(-0.059f64).to_le_bytes());
+        // Then k, r, p (30 float64 without counts), two binnings and the ROI: 5 u32 and a bool.
+        let k_at = at(48 + 5 * 8);
+        assert_eq!(&b[k_at..k_at + 8], &503.2f64.to_le_bytes());
+        assert_eq!(b.len(), k_at + 30 * 8 + 6 * 4 + 1);
+        assert_eq!(*b.last().unwrap(), 1);
+        // ROS 1: no alignment, no NUL, seq first: `D` count right after the string.
+        let r = m.to_ros1(3);
+        assert_eq!(&r[..4], &3u32.to_le_bytes());
+        let d_at = 4 + 8 + 4 + 7 + 8 + 4 + 9;
+        assert_eq!(&r[d_at - 9..d_at], b"plumb_bob");
+        assert_eq!(&r[d_at..d_at + 4], &5u32.to_le_bytes());
+        assert_eq!(r.len(), d_at + 4 + 35 * 8 + 6 * 4 + 1);
+        // An absurd `d` count is refused before allocating.
+        let mut bad = b.clone();
+        bad[at(44)..at(48)].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(matches!(
+            CameraInfoMsg::from_cdr(&bad),
+            Err(MsgError::BadCount { offset, .. }) if offset == at(44)
+        ));
     }
 
     /// sensor_msgs/LaserScan in CDR worked out by hand from the CDR rules.
@@ -2209,6 +2402,7 @@ mod tests {
     fn ros1_md5_sums_follow_from_the_definitions() {
         check_md5::<LaserScanMsg>();
         check_md5::<ImageMsg>();
+        check_md5::<CameraInfoMsg>();
         check_md5::<CompressedImageMsg>();
         check_md5::<TransformStampedMsg>();
         check_md5::<TfMessage>();
@@ -2313,6 +2507,7 @@ mod tests {
     fn definitions_list_dependencies_in_tool_order() {
         check_definitions::<LaserScanMsg>();
         check_definitions::<ImageMsg>();
+        check_definitions::<CameraInfoMsg>();
         check_definitions::<CompressedImageMsg>();
         check_definitions::<TransformStampedMsg>();
         check_definitions::<TfMessage>();
@@ -2542,6 +2737,7 @@ mod tests {
         check2::<PoseStampedMsg>();
         check2::<PathMsg>();
         check2::<OdometryMsg>();
+        check2::<CameraInfoMsg>();
         // The field lists that matter to readers.
         let (root, _) = split_definition(MarkerMsg::ros2_definition());
         let (fields, _) = parse_msg(root);
