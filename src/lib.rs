@@ -34,6 +34,7 @@ pub mod map;
 pub mod overlay;
 pub mod pointcloud;
 pub mod rig;
+pub mod rig_draft;
 pub mod rplidar;
 pub mod session;
 pub mod sim;

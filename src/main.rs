@@ -93,6 +93,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Rig files: draft one from a log.
+    Rig {
+        #[command(subcommand)]
+        what: cli::rig::RigCommand,
+    },
     /// Inspect logs (MCAP or ROS 1 bags).
     Log {
         #[command(subcommand)]
@@ -305,6 +310,7 @@ fn run() -> Result<()> {
             json,
         } => cli::log::run_record(rig, out, duration, lidar, mode, capture_dir, json)?,
         Command::Log { what } => cli::log::run(what)?,
+        Command::Rig { what } => cli::rig::run(what)?,
         Command::Contour { what } => cli::contour::run(what)?,
         Command::Compare { seed, out, json } => cli::checkerboard::run_compare(seed, out, json)?,
         Command::Sim {

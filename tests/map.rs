@@ -19,7 +19,7 @@ use crate::end_to_end::tempdir;
 /// A 24 s drive past three objects (a cabinet, a cone, a box), simulated once per test
 /// binary, with the rig exactly calibrated (so the map's own errors are measured): the log and
 /// the rig's path.
-fn drive() -> &'static (PathBuf, PathBuf) {
+pub(crate) fn drive() -> &'static (PathBuf, PathBuf) {
     static DRIVE: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     DRIVE.get_or_init(|| {
         let dir = tempdir("map-drive");
@@ -36,7 +36,7 @@ fn drive() -> &'static (PathBuf, PathBuf) {
     })
 }
 
-fn map_json(args: &[&str]) -> serde_json::Value {
+pub(crate) fn map_json(args: &[&str]) -> serde_json::Value {
     let (ok, out, err) = lidarcam(args);
     assert!(ok, "{err}");
     serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"))

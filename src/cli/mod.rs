@@ -6,4 +6,5 @@ pub mod kobuki;
 pub mod lidar;
 pub mod log;
 pub mod map;
+pub mod rig;
 pub mod run;
