@@ -445,3 +445,171 @@ fn rig_draft_says_what_a_log_lacks_and_keeps_an_existing_file() {
     assert!(!ok && err.contains("--force"), "{err}");
     assert_eq!(std::fs::read_to_string(&out).unwrap(), "# mine\n");
 }
+
+/// A log as a robot with a RealSense-style camera (raw, with a depth stream and a
+/// rational_polynomial CameraInfo), a USB camera (JPEG, no CameraInfo, not in /tf_static), an
+/// S1 on `/scan` and a Livox cloud, without odometry.
+#[test]
+fn rig_draft_of_a_mixed_real_robot_log() {
+    use lidarcam::log::msgs::{
+        Header, ImageMsg, PointCloud2Msg, PointFieldMsg, Time, TransformStampedMsg,
+    };
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = tempdir("rig-draft-mixed");
+    let log = dir.join("robot.mcap");
+    let mut w = LogWriter::create(&log).unwrap();
+    let header = |t: f64, frame: &str| Header {
+        stamp: Time::from_secs_f64(t),
+        frame_id: frame.into(),
+    };
+    let ns = |t: f64| (t * 1e9) as u64;
+    let s1 = lidarcam::lidar2d::LidarModel::S1.spec();
+    let mut jpeg = Vec::new();
+    image::RgbImage::from_pixel(64, 48, image::Rgb([200, 30, 30]))
+        .write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+    let mount = |frame: &str, z: f64| TransformStampedMsg {
+        header: header(1.0, "base_link"),
+        child_frame_id: frame.into(),
+        transform: transform_of(&Pose3::translation(0.1, 0.0, z)),
+    };
+    w.write(
+        "/tf_static",
+        ns(1.0),
+        &TfMessage {
+            transforms: vec![
+                mount("laser", 0.3),
+                mount("camera_color_optical_frame", 0.5),
+            ],
+        },
+    )
+    .unwrap();
+    for i in 0..11 {
+        let t = 1.0 + i as f64 / s1.scan_rate_hz;
+        let n = (360.0 / s1.angular_step_deg) as usize;
+        let scan = LaserScanMsg {
+            header: header(t, "laser"),
+            angle_increment: s1.angular_step_deg.to_radians() as f32,
+            ranges: vec![2.0; n],
+            ..Default::default()
+        };
+        w.write("/scan", ns(t), &scan).unwrap();
+        let rgb = ImageMsg {
+            header: header(t, "camera_color_optical_frame"),
+            width: 4,
+            height: 3,
+            encoding: "rgb8".into(),
+            step: 12,
+            data: vec![0; 36],
+            ..Default::default()
+        };
+        w.write("/camera/color/image_raw", ns(t), &rgb).unwrap();
+        let depth = ImageMsg {
+            header: header(t, "camera_depth_optical_frame"),
+            width: 2,
+            height: 2,
+            encoding: "16UC1".into(),
+            step: 4,
+            data: vec![0; 8],
+            ..Default::default()
+        };
+        w.write("/camera/depth/image_rect_raw", ns(t), &depth)
+            .unwrap();
+        let info = CameraInfoMsg {
+            header: header(t, "camera_color_optical_frame"),
+            width: 4,
+            height: 3,
+            distortion_model: "rational_polynomial".into(),
+            d: vec![0.1, -0.2, 0.001, 0.002, 0.03, 0.4, 0.5, 0.6],
+            k: [3.1, 0.0, 1.6, 0.0, 3.2, 1.1, 0.0, 0.0, 1.0],
+            ..Default::default()
+        };
+        w.write("/camera/color/camera_info", ns(t), &info).unwrap();
+        let usb = CompressedImageMsg {
+            header: header(t, "usb_cam"),
+            format: "jpeg".into(),
+            data: jpeg.clone(),
+        };
+        w.write("/usb_cam/image_raw/compressed", ns(t), &usb)
+            .unwrap();
+        let cloud = PointCloud2Msg {
+            header: header(t, "livox_frame"),
+            height: 1,
+            width: 1,
+            fields: ["x", "y", "z"]
+                .iter()
+                .enumerate()
+                .map(|(k, n)| PointFieldMsg {
+                    name: (*n).into(),
+                    offset: 4 * k as u32,
+                    datatype: PointFieldMsg::FLOAT32,
+                    count: 1,
+                })
+                .collect(),
+            point_step: 12,
+            row_step: 12,
+            data: vec![0; 12],
+            is_dense: true,
+            ..Default::default()
+        };
+        w.write("/livox/lidar", ns(t), &cloud).unwrap();
+    }
+    w.finish().unwrap();
+
+    let draft = lidarcam::rig_draft::draft_rig(&log).unwrap();
+    let out = dir.join("drafted.toml");
+    draft.write(&out, false).unwrap();
+    let rig = Rig::load(&out).unwrap();
+    assert_eq!(rig, draft.rig);
+    let text = std::fs::read_to_string(&out).unwrap();
+
+    let l = rig.lidar("laser", &out).unwrap();
+    assert_eq!(l.model, lidarcam::lidar2d::LidarModel::S1);
+    assert_eq!(l.topic(), "/scan");
+    assert!((l.height_m - 0.3).abs() < 1e-12);
+    // Two cameras (the depth stream left out and said so).
+    assert_eq!(rig.cameras.len(), 2, "{text}");
+    assert!(
+        text.contains("/camera/depth/image_rect_raw (depth, 16UC1)"),
+        "{text}"
+    );
+    let c = rig.camera("camera_color", &out).unwrap();
+    assert_eq!((c.width, c.height), (4, 3));
+    assert_eq!(c.topic.as_deref(), Some("/camera/color/image_raw"));
+    let k = c.intrinsics.unwrap();
+    assert_eq!((k.fx, k.fy, k.cx, k.cy), (3.1, 3.2, 1.6, 1.1));
+    assert_eq!(k.distortion, [0.1, -0.2, 0.001, 0.002, 0.03]);
+    assert!(
+        comments_above(&text, "camera_color", "intrinsics")
+            .join(" ")
+            .contains("approximated by its first five"),
+        "{text}"
+    );
+    assert!((c.base_from_camera().translation.vector.z - 0.5).abs() < 1e-12);
+    // The USB camera: size from the JPEG's header; no CameraInfo of its own; not in /tf_static.
+    let u = rig.camera("usb_cam", &out).unwrap();
+    assert_eq!((u.width, u.height), (64, 48));
+    assert!(u.intrinsics.is_none());
+    assert!(
+        comments_above(&text, "usb_cam", "base_from_camera")
+            .iter()
+            .any(|c| c.starts_with("# guessed:")),
+        "{text}"
+    );
+    // The Livox cloud: a 3D LiDAR, on its topic, its mounting unknown.
+    let l3 = rig.lidar3d.as_ref().unwrap();
+    assert_eq!(l3.model, lidarcam::lidar3d::Lidar3dModel::Avia);
+    assert_eq!(l3.topic(), "/livox/lidar");
+    assert!(l3.base_from_lidar.is_none());
+    // No odometry: no base, and the header says what stands in.
+    assert!(rig.base.is_none());
+    assert!(text.contains("No nav_msgs/Odometry topic"), "{text}");
+    // Written once; a second write without force keeps it.
+    assert!(matches!(
+        draft.write(&out, false),
+        Err(lidarcam::rig_draft::DraftError::Exists { .. })
+    ));
+}
