@@ -537,7 +537,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
         };
         let mut lidar = Rplidar::connect(c.clone()).map_err(err)?;
         let mode = lidar.choose_mode(None).map_err(err)?;
-        lidars.push((spec.name.clone(), port, c, lidar, mode));
+        lidars.push(((spec.name.clone(), spec.topic()), port, c, lidar, mode));
     }
     let base = match &rig.base {
         Some(b) => {
@@ -570,7 +570,11 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 None => continue,
             },
         };
-        cameras.push((cam.name.clone(), cam.frame_id(), source));
+        cameras.push((
+            (cam.name.clone(), cam.topics().compressed),
+            cam.frame_id(),
+            source,
+        ));
     }
 
     let log = match &config.record {
@@ -647,27 +651,14 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
     let mut reports: Vec<Shared> = Vec::new();
     let mut threads = Vec::new();
     let mut lidar_index = Vec::new();
-    // Each device's topic as the rig names it (every device here came from the rig).
-    let lidar_topic = |name: &str| {
-        rig.lidars
-            .iter()
-            .find(|l| l.name == name)
-            .map_or_else(|| format!("/{name}/scan"), |l| l.topic())
-    };
-    let camera_topic = |name: &str| {
-        rig.cameras.iter().find(|c| c.name == name).map_or_else(
-            || format!("/{name}/image_raw/compressed"),
-            |c| c.topics().compressed,
-        )
-    };
     let odom_topic = rig.odom_topic();
-    for (name, port, c, lidar, mode) in lidars {
+    for ((name, topic), port, c, lidar, mode) in lidars {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
             name: name.clone(),
             kind: "lidar".into(),
             source: port,
-            topic: lidar_topic(&name),
+            topic,
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -698,13 +689,13 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 .expect("spawning a thread"),
         );
     }
-    for (name, frame_id, source) in cameras {
+    for ((name, topic), frame_id, source) in cameras {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
             name: name.clone(),
             kind: "camera".into(),
             source: source.describe(),
-            topic: camera_topic(&name),
+            topic,
             ..Default::default()
         }));
         reports.push(report.clone());

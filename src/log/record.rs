@@ -281,7 +281,7 @@ pub fn record(
             lidar.set_capture(Box::new(std::io::BufWriter::new(file)));
         }
         let mode = lidar.choose_mode(config.mode.as_deref()).map_err(device)?;
-        lidars.push((spec.name.clone(), port, lidar, mode));
+        lidars.push(((spec.name.clone(), spec.topic()), port, lidar, mode));
     }
     let mut cameras = Vec::new();
     for cam in &rig.cameras {
@@ -317,13 +317,8 @@ pub fn record(
     let (tx, rx): (SyncSender<Item>, Receiver<Item>) = sync_channel(1024);
     let mut threads = Vec::new();
     let mut reports = Vec::new();
-    for (i, (name, port, lidar, mode)) in lidars.into_iter().enumerate() {
+    for (i, ((name, topic), port, lidar, mode)) in lidars.into_iter().enumerate() {
         let stats = Arc::new(Mutex::new((DriverStats::default(), None)));
-        let topic = rig
-            .lidars
-            .iter()
-            .find(|l| l.name == name)
-            .map_or_else(|| format!("/{name}/scan"), |l| l.topic());
         reports.push(LidarReport {
             name: name.clone(),
             port,
