@@ -36,7 +36,7 @@ pub(crate) fn drive() -> &'static (PathBuf, PathBuf) {
     })
 }
 
-fn map_json(args: &[&str]) -> serde_json::Value {
+pub(crate) fn map_json(args: &[&str]) -> serde_json::Value {
     let (ok, out, err) = lidarcam(args);
     assert!(ok, "{err}");
     serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"))

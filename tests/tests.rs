@@ -14,3 +14,4 @@ mod kobuki;
 mod live;
 mod logs;
 mod map;
+mod rig;

@@ -537,7 +537,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
         };
         let mut lidar = Rplidar::connect(c.clone()).map_err(err)?;
         let mode = lidar.choose_mode(None).map_err(err)?;
-        lidars.push((spec.name.clone(), port, c, lidar, mode));
+        lidars.push(((spec.name.clone(), spec.topic()), port, c, lidar, mode));
     }
     let base = match &rig.base {
         Some(b) => {
@@ -570,7 +570,11 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 None => continue,
             },
         };
-        cameras.push((cam.name.clone(), cam.frame_id(), source));
+        cameras.push((
+            (cam.name.clone(), cam.topics().compressed),
+            cam.frame_id(),
+            source,
+        ));
     }
 
     let log = match &config.record {
@@ -647,13 +651,14 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
     let mut reports: Vec<Shared> = Vec::new();
     let mut threads = Vec::new();
     let mut lidar_index = Vec::new();
-    for (name, port, c, lidar, mode) in lidars {
+    let odom_topic = rig.odom_topic();
+    for ((name, topic), port, c, lidar, mode) in lidars {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
             name: name.clone(),
             kind: "lidar".into(),
             source: port,
-            topic: format!("/{name}/scan"),
+            topic,
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -672,7 +677,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             name: "base".into(),
             kind: "base".into(),
             source: port,
-            topic: "/odom".into(),
+            topic: odom_topic.clone(),
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -684,13 +689,13 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                 .expect("spawning a thread"),
         );
     }
-    for (name, frame_id, source) in cameras {
+    for ((name, topic), frame_id, source) in cameras {
         let i = reports.len();
         let report = Arc::new(Mutex::new(DeviceReport {
             name: name.clone(),
             kind: "camera".into(),
             source: source.describe(),
-            topic: format!("/{name}/image_raw/compressed"),
+            topic,
             ..Default::default()
         }));
         reports.push(report.clone());
@@ -746,7 +751,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
                     odometry_msg(r.stamp_s, &pose, o.v_m_s, o.w_rad_s, [0.0; 6], [0.0; 6]);
                 msg.pose.covariance = o.ros_pose_covariance();
                 msg.twist.covariance = o.ros_twist_covariance();
-                sink.put("/odom", r.stamp_s, &msg);
+                sink.put(&odom_topic, r.stamp_s, &msg);
                 sink.put("/tf", r.stamp_s, &odom_tf(r.stamp_s, &pose));
                 if let Some((track, unix_at_epoch)) = &truth {
                     let (x, y, yaw) = track.at(r.stamp_s - unix_at_epoch);

@@ -281,7 +281,7 @@ pub fn record(
             lidar.set_capture(Box::new(std::io::BufWriter::new(file)));
         }
         let mode = lidar.choose_mode(config.mode.as_deref()).map_err(device)?;
-        lidars.push((spec.name.clone(), port, lidar, mode));
+        lidars.push(((spec.name.clone(), spec.topic()), port, lidar, mode));
     }
     let mut cameras = Vec::new();
     for cam in &rig.cameras {
@@ -300,7 +300,7 @@ pub fn record(
             message: format!("{source}: {e}"),
         })?;
         cameras.push((
-            cam.name.clone(),
+            cam.topics().compressed,
             cam.frame_id(),
             files,
             cam.fps.unwrap_or(10.0),
@@ -317,12 +317,12 @@ pub fn record(
     let (tx, rx): (SyncSender<Item>, Receiver<Item>) = sync_channel(1024);
     let mut threads = Vec::new();
     let mut reports = Vec::new();
-    for (i, (name, port, lidar, mode)) in lidars.into_iter().enumerate() {
+    for (i, ((name, topic), port, lidar, mode)) in lidars.into_iter().enumerate() {
         let stats = Arc::new(Mutex::new((DriverStats::default(), None)));
         reports.push(LidarReport {
             name: name.clone(),
             port,
-            topic: format!("/{name}/scan"),
+            topic,
             serial: lidar.info().serial_hex(),
             model: lidar.info().model_name(),
             mode: mode.name.clone(),
@@ -340,8 +340,8 @@ pub fn record(
         ));
     }
     let mut camera_topics = Vec::new();
-    for (i, (name, frame_id, files, fps)) in cameras.into_iter().enumerate() {
-        camera_topics.push(format!("/{name}/image_raw/compressed"));
+    for (i, (topic, frame_id, files, fps)) in cameras.into_iter().enumerate() {
+        camera_topics.push(topic);
         let (tx, stop) = (tx.clone(), stop.clone());
         std::thread::spawn(move || camera_thread(i, frame_id, files, fps, tx, stop));
     }
