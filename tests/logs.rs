@@ -205,7 +205,7 @@ fn random_bytes_and_wrong_files_give_clear_errors() {
     std::fs::write(&junk, b"not a log at all").unwrap();
     let (ok, _, err) = lidarcam(&["log", "info", junk.to_str().unwrap()]);
     assert!(!ok);
-    assert!(err.contains("not an MCAP file or ROS 1 bag"), "{err}");
+    assert!(err.contains("not an MCAP file, ROS 1 bag"), "{err}");
     // An MCAP magic followed by random bytes: no panic, damage reported.
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut bytes = mcap::MAGIC.to_vec();

@@ -3,6 +3,7 @@
 #![allow(clippy::needless_range_loop, clippy::type_complexity)]
 
 mod bad_input;
+mod bags;
 mod checkerboard;
 mod common;
 mod contours;

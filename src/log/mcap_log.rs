@@ -49,7 +49,10 @@ pub enum LogError {
         path: PathBuf,
         source: mcap::McapError,
     },
-    #[error("{path}: not an MCAP file or ROS 1 bag (starts with {start:02X?})")]
+    #[error(
+        "{path}: not an MCAP file, ROS 1 bag, rosbag2 sqlite3 file or rosbag2 directory \
+         (starts with {start:02X?})"
+    )]
     UnknownFormat { path: PathBuf, start: Vec<u8> },
     #[error("{path}: {message}")]
     Bag { path: PathBuf, message: String },

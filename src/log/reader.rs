@@ -1,4 +1,6 @@
-//! One reader for both log formats: MCAP (ROS 2, CDR) and ROS 1 bags, by their magic bytes.
+//! One reader for every log container: MCAP files (ROS 2, CDR), ROS 1 bags and bare rosbag2
+//! sqlite3 files, told apart by their magic bytes, and rosbag2 bag directories (sqlite3 or
+//! MCAP storage).
 
 use std::fs::File;
 use std::io::{BufReader, Read};
@@ -9,6 +11,7 @@ use crate::log::convert::msg_to_scan;
 use crate::log::mcap_log::{Damage, LogError, LogMessage, McapReader};
 use crate::log::msgs::{LaserScanMsg, MsgError, RosMessage};
 use crate::log::rosbag1::{self, BagError, BagReader};
+use crate::log::rosbag2::{self, Db3Reader, Rosbag2Reader};
 
 /// A log being read, message by message, in file order.
 pub enum LogReader {
@@ -18,6 +21,10 @@ pub enum LogReader {
         reader: Box<BagReader<BufReader<File>>>,
         damage: Vec<Damage>,
     },
+    /// A bare rosbag2 sqlite3 file (`.db3`).
+    Sqlite(Box<Db3Reader>),
+    /// A rosbag2 bag directory.
+    Rosbag2(Box<Rosbag2Reader>),
 }
 
 /// A ROS 1 type name in its ROS 2 spelling (`sensor_msgs/LaserScan` -> `sensor_msgs/msg/LaserScan`).
@@ -33,7 +40,9 @@ fn bag_offset(e: &BagError) -> u64 {
         BagError::Io { offset, .. }
         | BagError::Truncated { offset, .. }
         | BagError::Malformed { offset, .. }
-        | BagError::Compressed { offset, .. }
+        | BagError::UnknownCompression { offset, .. }
+        | BagError::Decompress { offset, .. }
+        | BagError::InCompressedChunk { offset, .. }
         | BagError::UnknownConnection { offset, .. } => *offset,
         BagError::IndexMissing { index_pos, .. } => *index_pos,
         _ => 0,
@@ -41,13 +50,27 @@ fn bag_offset(e: &BagError) -> u64 {
 }
 
 impl LogReader {
-    /// Opens `path`, telling MCAP from a ROS 1 bag by the first bytes.
+    /// Opens `path`: a rosbag2 bag directory (or its `metadata.yaml`), or a file told by its
+    /// first bytes (MCAP, ROS 1 bag, sqlite3).
     pub fn open(path: &Path) -> Result<LogReader, LogError> {
+        if path.is_dir() {
+            return Ok(LogReader::Rosbag2(Box::new(Rosbag2Reader::open(path)?)));
+        }
+        if path.file_name().is_some_and(|n| n == "metadata.yaml")
+            && let Some(dir) = path.parent()
+        {
+            let dir = if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            };
+            return Ok(LogReader::Rosbag2(Box::new(Rosbag2Reader::open(dir)?)));
+        }
         let io = |source| LogError::Io {
             path: path.to_path_buf(),
             source,
         };
-        let mut start = [0u8; 13];
+        let mut start = [0u8; 16];
         let mut f = File::open(path).map_err(io)?;
         let mut got = 0;
         while got < start.len() {
@@ -59,7 +82,10 @@ impl LogReader {
         if got >= 8 && start[..8] == *mcap::MAGIC {
             return Ok(LogReader::Mcap(McapReader::open(path)?));
         }
-        if got == 13 && start == *rosbag1::MAGIC {
+        if got >= 16 && start == *rosbag2::SQLITE_MAGIC {
+            return Ok(LogReader::Sqlite(Box::new(Db3Reader::open(path)?)));
+        }
+        if got >= 13 && start[..13] == *rosbag1::MAGIC {
             let reader = BagReader::open(path).map_err(|e| LogError::Bag {
                 path: path.to_path_buf(),
                 message: e.to_string(),
@@ -80,6 +106,8 @@ impl LogReader {
         match self {
             LogReader::Mcap(_) => "mcap",
             LogReader::Bag { .. } => "ros1bag",
+            LogReader::Sqlite(_) => "sqlite3",
+            LogReader::Rosbag2(r) => r.format(),
         }
     }
 
@@ -87,6 +115,8 @@ impl LogReader {
     pub fn next_message(&mut self) -> Option<LogMessage> {
         match self {
             LogReader::Mcap(r) => r.next_message(),
+            LogReader::Sqlite(r) => r.next_message(),
+            LogReader::Rosbag2(r) => r.next_message(),
             LogReader::Bag { reader, damage, .. } => loop {
                 match reader.next()? {
                     Ok(m) => {
@@ -117,6 +147,8 @@ impl LogReader {
         match self {
             LogReader::Mcap(r) => r.damage().to_vec(),
             LogReader::Bag { damage, .. } => damage.clone(),
+            LogReader::Sqlite(r) => r.damage().to_vec(),
+            LogReader::Rosbag2(r) => r.damage(),
         }
     }
 
@@ -124,6 +156,8 @@ impl LogReader {
         match self {
             LogReader::Mcap(r) => r.skipped_bytes(),
             LogReader::Bag { reader, .. } => reader.skipped_bytes(),
+            LogReader::Sqlite(_) => 0,
+            LogReader::Rosbag2(r) => r.skipped_bytes(),
         }
     }
 
@@ -132,6 +166,8 @@ impl LogReader {
         match self {
             LogReader::Mcap(r) => r.progress(),
             LogReader::Bag { reader, .. } => reader.progress(),
+            LogReader::Sqlite(r) => r.progress(),
+            LogReader::Rosbag2(r) => r.progress(),
         }
     }
 
@@ -139,6 +175,8 @@ impl LogReader {
         match self {
             LogReader::Mcap(r) => r.path(),
             LogReader::Bag { path, .. } => path,
+            LogReader::Sqlite(r) => r.path(),
+            LogReader::Rosbag2(r) => r.path(),
         }
     }
 }
@@ -150,7 +188,7 @@ pub trait MessageSource {
     fn next_message(&mut self) -> Option<LogMessage>;
     /// Bytes consumed and in all, for progress bars (0 when unknown).
     fn progress(&self) -> (u64, u64);
-    /// `mcap`, `ros1bag` or `live`.
+    /// `mcap`, `ros1bag`, `sqlite3`, `rosbag2-sqlite3`, `rosbag2-mcap` or `live`.
     fn format(&self) -> &'static str;
     /// Damage met so far.
     fn damage(&self) -> Vec<Damage>;

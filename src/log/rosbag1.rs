@@ -29,8 +29,12 @@
 //! ([`BagReader::skipped_bytes`] counts what it passed over). A file cut short yields every
 //! complete record of the last chunk, then an error.
 //!
-//! Not for: compressed chunks (a clear error suggests `rosbag decompress`), encrypted bags, or
-//! random access by time (this reader streams).
+//! Chunks may be uncompressed, bz2 (`rosbag record -j`) or lz4 (`--lz4`: roslz4 writes the LZ4
+//! *frame* format). A compressed chunk's records have no file offsets of their own: errors
+//! inside one name the chunk's offset and the record's offset in the uncompressed data, and
+//! reading goes on at the next chunk (the chunk's length is known good).
+//!
+//! Not for: encrypted bags, or random access by time (this reader streams).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -113,12 +117,27 @@ pub enum BagError {
          the file is truncated"
     )]
     IndexMissing { index_pos: u64, len: u64 },
-    /// A compressed chunk, which this reader does not decode.
+    /// A chunk compressed with something other than bz2 or lz4.
     #[error(
-        "byte {offset}: chunk compressed with `{compression}`; this reader handles only \
-         uncompressed bags (run `rosbag decompress` on the file first)"
+        "byte {offset}: chunk compressed with `{compression}`, which this reader does not know \
+         (it reads `none`, `bz2` and `lz4`)"
     )]
-    Compressed { offset: u64, compression: String },
+    UnknownCompression { offset: u64, compression: String },
+    /// A bz2 or lz4 chunk whose data does not decompress to the size its header gives.
+    #[error("byte {offset}: {compression} chunk does not decompress: {detail}")]
+    Decompress {
+        offset: u64,
+        compression: String,
+        detail: String,
+    },
+    /// Damage inside a compressed chunk, at `inner` in its uncompressed data.
+    #[error("byte {offset}: in the {compression} chunk, at uncompressed byte {inner}: {detail}")]
+    InCompressedChunk {
+        offset: u64,
+        compression: String,
+        inner: u64,
+        detail: String,
+    },
     /// A message whose connection no connection record declared.
     #[error("byte {offset}: message on connection {conn}, which no connection record declares")]
     UnknownConnection { offset: u64, conn: u32 },
@@ -476,8 +495,11 @@ impl RecordHead {
 /// The uncompressed data of the chunk being read.
 struct OpenChunk {
     data: Vec<u8>,
-    /// File offset of `data[0]`.
+    /// File offset of `data[0]` (0 for a compressed chunk: see `compressed`).
     data_pos: u64,
+    /// For a compressed chunk, its record's file offset and its compression: errors inside it
+    /// name both, and its framing lost means going on at the next top-level record.
+    compressed: Option<(u64, String)>,
     cursor: usize,
     /// Set when the file ends inside this chunk: reported after its complete records.
     cut: Option<BagError>,
@@ -581,13 +603,13 @@ impl<R: Read + Seek> BagReader<R> {
         self.index_pos
     }
 
-    /// Bytes passed over without being decoded: damaged regions skipped while resynchronising,
-    /// and compressed chunks.
     /// How far reading has got: the next top-level record's offset, and the file's length.
     pub fn progress(&self) -> (u64, u64) {
         (self.pos.min(self.len), self.len)
     }
 
+    /// Bytes passed over without being decoded: damaged regions skipped while resynchronising,
+    /// and chunks that could not be decompressed at all.
     pub fn skipped_bytes(&self) -> u64 {
         self.skipped
     }
@@ -824,14 +846,18 @@ impl<R: Read + Seek> BagReader<R> {
         let compression = fields.require("compression", rec)?;
         let size = fields.u32("size", rec)?;
         let available = self.len - head.data_pos;
-        if compression != b"none" {
-            self.check_data_fits(head, "chunk")?;
-            self.pos = head.end();
-            self.skipped += u64::from(head.data_len);
-            return Err(BagError::Compressed {
-                offset: head.pos,
-                compression: lossy(compression),
-            });
+        match compression {
+            b"none" => {}
+            b"bz2" | b"lz4" => return self.open_compressed_chunk(head, lossy(compression), size),
+            _ => {
+                self.check_data_fits(head, "chunk")?;
+                self.pos = head.end();
+                self.skipped += u64::from(head.data_len);
+                return Err(BagError::UnknownCompression {
+                    offset: head.pos,
+                    compression: lossy(compression),
+                });
+            }
         }
         // Uncompressed, the two lengths agree; if they do not, one of them is damaged, and
         // trusting either could mean reading most of the file as one chunk.
@@ -857,6 +883,52 @@ impl<R: Read + Seek> BagReader<R> {
         self.chunk = Some(OpenChunk {
             data,
             data_pos: head.data_pos,
+            compressed: None,
+            cursor: 0,
+            cut,
+        });
+        Ok(())
+    }
+
+    /// Decompresses a bz2 or lz4 chunk. Whatever decompresses is read, so a chunk cut short
+    /// by the end of the file, or damaged part-way, still gives the records before the damage;
+    /// the damage is reported after them.
+    fn open_compressed_chunk(
+        &mut self,
+        head: &RecordHead,
+        compression: String,
+        size: u32,
+    ) -> Result<(), BagError> {
+        let available = self.len - head.data_pos;
+        let take = u64::from(head.data_len).min(available);
+        let raw = self.read_at(head.data_pos, take as usize)?;
+        self.pos = head.data_pos + take;
+        let (data, failure) = decompress_chunk(&compression, &raw, size);
+        let cut = if take < u64::from(head.data_len) {
+            Some(BagError::Truncated {
+                offset: head.pos,
+                what: format!("{compression} chunk data"),
+                need: u64::from(head.data_len),
+                left: available,
+            })
+        } else {
+            failure.map(|detail| BagError::Decompress {
+                offset: head.pos,
+                compression: compression.clone(),
+                detail,
+            })
+        };
+        if data.is_empty() {
+            self.skipped += take;
+            return match cut {
+                Some(e) => Err(e),
+                None => Ok(()),
+            };
+        }
+        self.chunk = Some(OpenChunk {
+            data,
+            data_pos: 0,
+            compressed: Some((head.pos, compression)),
             cursor: 0,
             cut,
         });
@@ -895,16 +967,19 @@ impl<R: Read + Seek> BagReader<R> {
                 Ok(rec) => rec,
                 Err(e) => {
                     // The chunk's framing is lost from here on (or the file ends): scan for the
-                    // next chunk from here. If the file ends inside this chunk, say that.
-                    self.resync_from = Some(at);
+                    // next chunk from here (in a compressed chunk, the next record after it is
+                    // where its header says). If the file ends inside this chunk, say that.
+                    if chunk.compressed.is_none() {
+                        self.resync_from = Some(at);
+                    }
                     return Some(Err(match chunk.cut.take() {
                         Some(cut) => self.report_cut(cut),
-                        None => e,
+                        None => in_chunk(&chunk, e),
                     }));
                 }
             };
             chunk.cursor += rec.size;
-            let result = self.inner_record(&rec, at);
+            let result = self.inner_record(&rec, at).map_err(|e| in_chunk(&chunk, e));
             match result {
                 Ok(None) => continue,
                 Ok(Some(m)) => {
@@ -975,6 +1050,73 @@ impl<R: Read + Seek> BagReader<R> {
         self.pos = self.len;
         Ok(())
     }
+}
+
+/// An error inside a compressed chunk, placed at the chunk's file offset (its `offset` is the
+/// record's offset in the uncompressed data).
+fn in_chunk(chunk: &OpenChunk, e: BagError) -> BagError {
+    let Some((offset, compression)) = &chunk.compressed else {
+        return e;
+    };
+    let inner = match &e {
+        BagError::Truncated { offset, .. }
+        | BagError::Malformed { offset, .. }
+        | BagError::UnknownConnection { offset, .. } => *offset,
+        _ => return e,
+    };
+    let text = e.to_string();
+    let detail = text
+        .strip_prefix(&format!("byte {inner}: "))
+        .unwrap_or(&text)
+        .to_string();
+    BagError::InCompressedChunk {
+        offset: *offset,
+        compression: compression.clone(),
+        inner,
+        detail,
+    }
+}
+
+/// Decompresses a chunk's data (`bz2`, or `lz4` in the LZ4 frame format as roslz4 writes it)
+/// and checks it against the `size` the chunk header gives. Returns what decompressed, even
+/// when the data is damaged or cut short, with what went wrong.
+fn decompress_chunk(compression: &str, raw: &[u8], size: u32) -> (Vec<u8>, Option<String>) {
+    let decoder: Box<dyn Read + '_> = match compression {
+        "bz2" => Box::new(bzip2::read::BzDecoder::new(raw)),
+        _ => match lz4::Decoder::new(raw) {
+            Ok(d) => Box::new(d),
+            Err(e) => return (Vec::new(), Some(format!("not an LZ4 frame: {e}"))),
+        },
+    };
+    // At most one byte past the promised size: enough to tell that the data is longer, without
+    // letting a damaged chunk fill memory. The size also bounds the first allocation.
+    let limit = u64::from(size) + 1;
+    let mut out = Vec::with_capacity((size as usize).min(64 << 20));
+    let mut reader = decoder.take(limit);
+    let mut buf = [0u8; 64 * 1024];
+    let failure = loop {
+        match reader.read(&mut buf) {
+            Ok(0) => break None,
+            Ok(n) => out.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => break Some(e.to_string()),
+        }
+    };
+    let got = out.len() as u64;
+    let failure = match failure {
+        Some(e) => Some(format!("{e} (after {got} of {size} bytes)")),
+        None if got > u64::from(size) => {
+            out.truncate(size as usize);
+            Some(format!(
+                "it holds more than the {size} bytes its header gives"
+            ))
+        }
+        None if got < u64::from(size) => Some(format!(
+            "it ends after {got} of the {size} bytes its header gives"
+        )),
+        None => None,
+    };
+    (out, failure)
 }
 
 impl<R: Read + Seek> Iterator for BagReader<R> {
@@ -1786,29 +1928,193 @@ mod tests {
         );
     }
 
+    /// The records of one chunk (a connection and `n` scans), uncompressed.
+    fn chunk_records(n: u64) -> Vec<u8> {
+        let mut data = Vec::new();
+        let conn_header = header_bytes(&[
+            ("md5sum", LaserScanMsg::ROS1_MD5.as_bytes()),
+            (
+                "message_definition",
+                LaserScanMsg::ros1_definition().as_bytes(),
+            ),
+            ("topic", b"/scan"),
+            ("type", LaserScanMsg::ROS1_TYPE.as_bytes()),
+        ]);
+        put_record(
+            &mut data,
+            &[
+                ("conn", &0u32.to_le_bytes()),
+                ("op", &[OP_CONNECTION]),
+                ("topic", b"/scan"),
+            ],
+            &conn_header,
+        );
+        for i in 0..n {
+            put_record(
+                &mut data,
+                &[
+                    ("conn", &0u32.to_le_bytes()),
+                    ("op", &[OP_MSG_DATA]),
+                    ("time", &time_to_bytes(T0 + i).unwrap()),
+                ],
+                &scan(i).to_ros1(0),
+            );
+        }
+        data
+    }
+
+    fn compress(compression: &str, data: &[u8]) -> Vec<u8> {
+        match compression {
+            "bz2" => {
+                let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::best());
+                e.write_all(data).unwrap();
+                e.finish().unwrap()
+            }
+            "lz4" => {
+                let mut e = lz4::EncoderBuilder::new().build(Vec::new()).unwrap();
+                e.write_all(data).unwrap();
+                let (out, r) = e.finish();
+                r.unwrap();
+                out
+            }
+            _ => data.to_vec(),
+        }
+    }
+
+    /// An unindexed bag of chunks, each `(compression, uncompressed size, data)`; with the
+    /// offset of each chunk record.
+    fn bag_of_chunks(chunks: &[(&str, usize, Vec<u8>)]) -> (Vec<u8>, Vec<usize>) {
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend_from_slice(&bag_header_record(0, 0, 0));
+        let mut at = Vec::new();
+        for (compression, size, data) in chunks {
+            at.push(bytes.len());
+            put_record(
+                &mut bytes,
+                &[
+                    ("compression", compression.as_bytes()),
+                    ("op", &[OP_CHUNK]),
+                    ("size", &(*size as u32).to_le_bytes()),
+                ],
+                data,
+            );
+        }
+        (bytes, at)
+    }
+
     #[test]
-    fn compressed_chunks_are_a_clear_error() {
+    fn bz2_and_lz4_chunks_read_as_uncompressed_ones() {
+        let records = chunk_records(5);
+        for compression in ["bz2", "lz4"] {
+            let packed = compress(compression, &records);
+            assert!(packed.len() < records.len());
+            let (bytes, _) = bag_of_chunks(&[
+                (compression, records.len(), packed.clone()),
+                ("none", records.len(), records.clone()),
+            ]);
+            let (msgs, errs, skipped) = read_all(&bytes).unwrap();
+            assert!(errs.is_empty(), "{compression}: {errs:?}");
+            assert_eq!((msgs.len(), skipped), (10, 0));
+            for (k, m) in msgs.iter().enumerate() {
+                let i = k as u64 % 5;
+                assert_eq!((m.topic.as_str(), m.time_ns), ("/scan", T0 + i));
+                assert_eq!(m.decode::<LaserScanMsg>().unwrap(), scan(i));
+            }
+        }
+    }
+
+    #[test]
+    fn a_damaged_compressed_chunk_keeps_what_decompresses_and_the_next_chunk() {
+        let records = chunk_records(40);
+        for compression in ["bz2", "lz4"] {
+            // Damage the second half of the compressed stream.
+            let mut packed = compress(compression, &records);
+            let n = packed.len();
+            for b in &mut packed[n / 2..] {
+                *b ^= 0x5A;
+            }
+            let (bytes, at) = bag_of_chunks(&[
+                (compression, records.len(), packed),
+                ("none", records.len(), records.clone()),
+            ]);
+            let (msgs, errs, _) = read_all(&bytes).unwrap();
+            // Every message of the intact chunk, and some or none of the damaged one.
+            assert!(msgs.len() >= 40 && msgs.len() < 80, "{}", msgs.len());
+            assert_eq!(msgs[msgs.len() - 40].time_ns, T0);
+            assert_eq!(errs.len(), 1, "{compression}: {errs:?}");
+            let text = errs[0].to_string();
+            assert!(
+                text.starts_with(&format!("byte {}: ", at[0])) && text.contains(compression),
+                "{text}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_compressed_chunk_cut_short_gives_its_complete_records() {
+        // Enough records for several 64 KB blocks.
+        let records = chunk_records(1000);
+        assert!(records.len() > 4 * 65536);
+        // lz4 frames decode block by block: a cut keeps the blocks before it.
+        let mut e = lz4::EncoderBuilder::new()
+            .block_size(lz4::BlockSize::Max64KB)
+            .build(Vec::new())
+            .unwrap();
+        e.write_all(&records).unwrap();
+        let packed = e.finish().0;
+        let (mut bytes, at) = bag_of_chunks(&[("lz4", records.len(), packed.clone())]);
+        bytes.truncate(at[0] + packed.len() * 3 / 4);
+        let (msgs, errs, _) = read_all(&bytes).unwrap();
+        assert!(msgs.len() > 100 && msgs.len() < 1000, "{}", msgs.len());
+        for (i, m) in msgs.iter().enumerate() {
+            assert_eq!(m.decode::<LaserScanMsg>().unwrap(), scan(i as u64));
+        }
+        assert_eq!(errs.len(), 1, "{errs:?}");
+        assert!(
+            matches!(&errs[0], BagError::Truncated { offset, .. } if *offset == at[0] as u64),
+            "{}",
+            errs[0]
+        );
+    }
+
+    #[test]
+    fn a_compressed_chunk_of_the_wrong_size_is_named() {
+        let records = chunk_records(3);
+        let (bytes, at) = bag_of_chunks(&[("bz2", records.len() + 10, compress("bz2", &records))]);
+        let (msgs, errs, _) = read_all(&bytes).unwrap();
+        assert_eq!(msgs.len(), 3);
+        let text = errs[0].to_string();
+        assert!(
+            text.contains(&format!("byte {}", at[0]))
+                && text.contains(&format!(
+                    "{} of the {} bytes",
+                    records.len(),
+                    records.len() + 10
+                )),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn an_unknown_compression_is_a_clear_error() {
         let mut bytes = MAGIC.to_vec();
         bytes.extend_from_slice(&bag_header_record(0, 0, 0));
         let at = bytes.len();
         put_record(
             &mut bytes,
             &[
-                ("compression", b"bz2"),
+                ("compression", b"zstd"),
                 ("op", &[OP_CHUNK]),
                 ("size", &100u32.to_le_bytes()),
             ],
-            b"BZh9 not really bz2",
+            b"not really zstd data",
         );
         let (msgs, errs, skipped) = read_all(&bytes).unwrap();
         assert!(msgs.is_empty());
         let msg = errs[0].to_string();
         assert!(msg.contains(&format!("byte {at}")), "{msg}");
-        assert!(
-            msg.contains("bz2") && msg.contains("rosbag decompress"),
-            "{msg}"
-        );
-        assert_eq!(skipped, 19);
+        assert!(msg.contains("`zstd`") && msg.contains("bz2"), "{msg}");
+        assert_eq!(skipped, 20);
     }
 
     #[test]
