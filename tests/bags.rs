@@ -275,7 +275,7 @@ fn a_truncated_db3_gives_the_rows_it_holds_and_names_itself() {
         "{damage:?}"
     );
     // The cut falls inside a page: that page is not read (SQLite would pad it with zeros).
-    assert!(bytes.len() * 6 / 10 % 4096 != 0);
+    assert!(!(bytes.len() * 6 / 10).is_multiple_of(4096));
     assert!(damage[0].contains("partial page"), "{damage:?}");
     // And through the CLI, as damage in `log info`.
     let v = info(&cut);

@@ -850,3 +850,70 @@ fn open_part(
     };
     Ok((reader, note_text))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan(yaml: &str) -> Result<Plan, String> {
+        parse_metadata(Path::new("bag/metadata.yaml"), yaml).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn metadata_as_rosbag2_writes_it() {
+        // rosbag2's C++ writer spells the mode in capitals; version 4 lists only files.
+        let p = plan(
+            "rosbag2_bagfile_information:\n  version: 4\n  storage_identifier: mcap\n  \
+             files:\n    - path: a_0.mcap.zstd\n    - path: a_1.mcap.zstd\n  \
+             message_count: 7\n  compression_format: zstd\n  compression_mode: FILE\n  \
+             topics_with_message_count:\n    - topic_metadata:\n        name: /scan\n        \
+             type: sensor_msgs/msg/LaserScan\n      message_count: 7\n",
+        )
+        .unwrap();
+        assert_eq!(p.storage, Storage::Mcap);
+        assert_eq!(p.compression, Compression::File);
+        assert_eq!(p.files, ["a_0.mcap.zstd", "a_1.mcap.zstd"]);
+        assert_eq!(p.message_count, Some(7));
+        assert_eq!(p.topic_counts["/scan"], 7);
+        let p = plan(
+            "rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n  \
+             relative_file_paths: [b_0.db3]\n  compression_format: zstd\n  \
+             compression_mode: MESSAGE\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (p.storage, p.compression),
+            (Storage::Sqlite3, Compression::Message)
+        );
+        assert_eq!(p.files, ["b_0.db3"]);
+    }
+
+    #[test]
+    fn metadata_errors_name_the_file_and_the_value() {
+        for (yaml, says) in [
+            (
+                "rosbag2_bagfile_information:\n  storage_identifier: rosbag_v2\n",
+                "`rosbag_v2`",
+            ),
+            (
+                "rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n  compression_format: lz4\n  compression_mode: file\n",
+                "`lz4`",
+            ),
+            (
+                "rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n  compression_format: zstd\n  compression_mode: storage\n",
+                "`storage`",
+            ),
+            (
+                "rosbag2_bagfile_information:\n  storage_identifier: [\n",
+                "not valid",
+            ),
+            ("something_else: 1\n", "rosbag2_bagfile_information"),
+        ] {
+            let e = plan(yaml).err().unwrap();
+            assert!(
+                e.starts_with("bag/metadata.yaml: ") && e.contains(says),
+                "{e}"
+            );
+        }
+    }
+}
