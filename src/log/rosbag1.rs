@@ -2096,6 +2096,39 @@ mod tests {
     }
 
     #[test]
+    fn random_bytes_in_a_compressed_chunk_are_an_error_and_the_next_chunk_reads() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let records = chunk_records(3);
+        for round in 0..200 {
+            let compression = if round % 2 == 0 { "bz2" } else { "lz4" };
+            let mut junk: Vec<u8> = (0..rng.random_range(0..4000))
+                .map(|_| rng.random())
+                .collect();
+            // Half the time a valid stream start, so the decoder gets past its header.
+            if round % 4 < 2 {
+                let good = compress(compression, &records);
+                junk.splice(0..0, good[..good.len().min(12)].iter().copied());
+            }
+            let size = rng.random_range(0..u32::MAX as usize);
+            let (bytes, at) = bag_of_chunks(&[
+                (compression, size, junk),
+                ("none", records.len(), records.clone()),
+            ]);
+            let (msgs, errs, _) = read_all(&bytes).unwrap();
+            assert_eq!(msgs.len(), 3, "round {round}: {errs:?}");
+            assert_eq!(errs.len(), 1, "round {round}: {errs:?}");
+            assert!(
+                errs[0]
+                    .to_string()
+                    .starts_with(&format!("byte {}: ", at[0])),
+                "{}",
+                errs[0]
+            );
+        }
+    }
+
+    #[test]
     fn an_unknown_compression_is_a_clear_error() {
         let mut bytes = MAGIC.to_vec();
         bytes.extend_from_slice(&bag_header_record(0, 0, 0));
