@@ -305,6 +305,62 @@ fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
     assert!(v["rms_px"].as_f64().unwrap() < 0.3);
 }
 
+/// OpenCV's own sample photos (`tests/fixtures/opencv`, 640x480 JPEGs decoded to PNG: a
+/// hand-held 9x6 board with cut outer squares, a narrow white border on a darker panel, strong
+/// barrel distortion) against OpenCV's result on the same files, recorded by
+/// `python3 tools/compare_intrinsics_opencv.py --write-reference
+/// tests/fixtures/opencv/opencv_reference.json` (findChessboardCorners, cornerSubPix,
+/// calibrateCamera with k3 fixed, the model lidarcam fits).
+#[test]
+fn opencv_sample_photos_calibrate_like_opencv() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/opencv");
+    let reference: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("opencv_reference.json")).unwrap())
+            .unwrap();
+    let images: Vec<String> = reference["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| dir.join(n.as_str().unwrap()).display().to_string())
+        .collect();
+    // A fact about the fixture, measured with the script: OpenCV accepts all 13 views.
+    assert_eq!(reference["views_used"], 13);
+    assert_eq!(images.len(), 13);
+    let mut args = vec![
+        "calibrate",
+        "intrinsics",
+        "--board",
+        "9x6",
+        "--square",
+        "0.025",
+        "--json",
+        "--images",
+    ];
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["images_used"], reference["views_used"], "{err}");
+    assert_eq!(v["images_skipped"].as_array().unwrap().len(), 0, "{err}");
+    for key in ["fx", "fy", "cx", "cy"] {
+        let (e, r) = (v[key].as_f64().unwrap(), reference[key].as_f64().unwrap());
+        assert!(
+            (e - r).abs() / r < 0.005,
+            "{key}: lidarcam {e:.3}, OpenCV {r:.3}"
+        );
+    }
+    // Both are sqrt(sum d^2 / N) over every corner of every view.
+    let (rms, rms_cv) = (
+        v["rms_px"].as_f64().unwrap(),
+        reference["rms_px"].as_f64().unwrap(),
+    );
+    assert!(
+        rms <= rms_cv + 0.02,
+        "RMS lidarcam {rms:.4} px, OpenCV {rms_cv:.4} px"
+    );
+}
+
 #[test]
 fn bad_checkerboard_input_is_refused_clearly() {
     let _exclusive = crate::common::cpu_exclusive();

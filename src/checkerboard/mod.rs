@@ -20,7 +20,9 @@
 //! 4. The board's outer edge is looked for beyond each side of the grid; seen edges pin down
 //!    where a partial grid sits on the board and expose boards of the wrong size.
 //! 5. Corners are refined at full resolution by iterated gradient orthogonality
-//!    (`cornerSubPix`-style) over a window scaled to the local square size.
+//!    (`cornerSubPix`-style) over a window scaled to the local square size, cut short on the
+//!    sides without grid neighbours where the squares there end early: printed boards often
+//!    have outer squares narrower than the rest, ending in a margin or a dark frame.
 //!
 //! The promise is **no false corners**: every reported corner is a verified X-junction in a
 //! verified grid, and a grid that does not fit the board is an error, never a mis-indexed
@@ -69,7 +71,7 @@ use grid::{
     remove_outliers, try_merge,
 };
 use plane::{Plane, normalised};
-use refine::{RefineParams, fit_corner_model, refine_corner};
+use refine::{RefineParams, fit_corner_model, refine_corner, square_reach};
 
 /// The physical board: inner-corner counts and square size.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,7 +160,10 @@ pub struct DetectOptions {
     /// Default: camera 0.2, LiDAR 0.6 (grain alone gives ~0.3 there).
     pub max_model_residual: f64,
     /// Camera path: largest distance (full-resolution px) between the gradient estimate and
-    /// the model-fit estimate of a corner. Default 0.2.
+    /// the model-fit estimate of a corner. Default 0.5: on clean renders the two agree within
+    /// 0.08 px, but on real JPEG photos (OpenCV's `left*.jpg`, squares 23-50 px, residual at
+    /// most 0.13) clean corners disagree by up to 0.47 px, and 0.2 threw a fifth of them away;
+    /// a foreign edge in the window shows in the residual check first.
     pub max_refine_disagreement_px: f64,
 }
 
@@ -190,7 +195,7 @@ impl DetectOptions {
             refine: RefineMethod::GradientOrthogonality,
             model_extent: 0.9,
             max_model_residual: 0.2,
-            max_refine_disagreement_px: 0.2,
+            max_refine_disagreement_px: 0.5,
         }
     }
 
@@ -674,22 +679,26 @@ fn judge(
         };
         let (u, v) = (l.u * f as f64, l.v * f as f64);
         let start = ctx.points[k] * f as f64 + Vector2::new(half, half);
+        let open = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+            .map(|(di, dj)| !g.cells.contains_key(&(pos.0 + di, pos.1 + dj)));
+        let reach = square_reach(full, start, u, v, open, ctx.corners[k].contrast);
         let r = match o.refine {
             // The model fit doubles as the check that the four squares around the corner are
             // what they should be: an occluder or a foreign edge inside the window raises the
             // residual and pulls the two estimates apart (clean corners: residual ~0.03 of the
             // half-contrast, estimates within 0.08 px; corners next to an occluder: >= 0.28).
-            RefineMethod::GradientOrthogonality => {
-                refine_corner(full, start, u, v, &rp).filter(|c| {
-                    fit_corner_model(full, *c, u, v, 0.6, 1.0).is_some_and(|m| {
+            RefineMethod::GradientOrthogonality => refine_corner(full, start, u, v, &rp, &reach)
+                .filter(|c| {
+                    fit_corner_model(full, *c, u, v, &reach.capped(0.6), 1.0).is_some_and(|m| {
                         m.rel_residual <= o.max_model_residual
                             && (m.pos - c).norm() <= o.max_refine_disagreement_px
                     })
-                })
+                }),
+            RefineMethod::ModelFit => {
+                fit_corner_model(full, start, u, v, &reach.capped(o.model_extent), 1.5)
+                    .filter(|m| m.rel_residual <= o.max_model_residual)
+                    .map(|m| m.pos)
             }
-            RefineMethod::ModelFit => fit_corner_model(full, start, u, v, o.model_extent, 1.5)
-                .filter(|m| m.rel_residual <= o.max_model_residual)
-                .map(|m| m.pos),
         };
         match r {
             Some(p) => {

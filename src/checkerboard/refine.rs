@@ -31,16 +31,50 @@ pub(crate) struct RefineParams {
     pub max_window_px: f64,
 }
 
-/// Refines `start` given the local square size `step_px` (both full-resolution pixels).
-/// Returns `None` when the patch leaves the image, the two edge directions are not both
-/// present in the window, or the estimate wanders off.
+/// How far a corner's window may reach from the corner along each lattice direction, in
+/// lattice units (squares): `start + a u + b v` with `-neg_i <= a <= pos_i` and
+/// `-neg_j <= b <= pos_j`. On the outer corner lines of a printed board the outer squares are
+/// often cut narrower than a square (OpenCV's sample board: about half a square) and end in a
+/// margin or a dark frame; a window reaching past them sees that edge, which biases both
+/// estimators and fails the model check, so the window is cut short on that side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Reach {
+    pub pos_i: f64,
+    pub neg_i: f64,
+    pub pos_j: f64,
+    pub neg_j: f64,
+}
+
+impl Reach {
+    /// Each side at most `r`.
+    pub fn capped(&self, r: f64) -> Self {
+        Reach {
+            pos_i: self.pos_i.min(r),
+            neg_i: self.neg_i.min(r),
+            pos_j: self.pos_j.min(r),
+            neg_j: self.neg_j.min(r),
+        }
+    }
+
+    /// Whether lattice offset (a, b) lies inside.
+    #[inline]
+    fn contains(&self, a: f64, b: f64) -> bool {
+        a <= self.pos_i && -a <= self.neg_i && b <= self.pos_j && -b <= self.neg_j
+    }
+}
+
+/// Refines `start` given the local square size `step_px` (both full-resolution pixels), using
+/// only pixels within `reach` of `start`. Returns `None` when the patch leaves the image, the
+/// two edge directions are not both present in the window, or the estimate wanders off.
 pub(crate) fn refine_corner(
     img: &Plane,
     start: Vector2<f64>,
     u: Vector2<f64>,
     v: Vector2<f64>,
     p: &RefineParams,
+    reach: &Reach,
 ) -> Option<Vector2<f64>> {
+    let lattice_inv = Matrix2::from_columns(&[u, v]).try_inverse()?;
     let step_px = u.norm().min(v.norm());
     if step_px.is_nan() || step_px <= 0.0 {
         return None;
@@ -94,6 +128,10 @@ pub(crate) fn refine_corner(
                 // Only pixels near one of the two edge lines through the current estimate.
                 let dq = q - c;
                 if dq.dot(&nu).abs() > band && dq.dot(&nv).abs() > band {
+                    continue;
+                }
+                let ab = lattice_inv * (q - start);
+                if !reach.contains(ab.x, ab.y) {
                     continue;
                 }
                 let w = (-d2 / sw2).exp();
@@ -180,16 +218,15 @@ fn erf(x: f64) -> f64 {
 
 /// Fits the blurred X-junction model I = m + h erf(d1 / (sqrt2 s)) erf(d2 / (sqrt2 s)) by
 /// Levenberg-Marquardt, where d1, d2 are the signed distances to two lines through the corner
-/// (free angles) and s is the edge blur. All pixels within `extent` lattice units of the start
-/// (|a|, |b| <= extent with `start + a u + b v`) take part, so the window follows perspective
-/// and stays inside the four squares around the corner. Using every pixel, not only the edge
+/// (free angles) and s is the edge blur. All pixels within `reach` of the start take part, so
+/// the window follows perspective and stays inside the four squares around the corner. Using every pixel, not only the edge
 /// gradients, is what makes it the better estimator on grainy LiDAR intensity images.
 pub(crate) fn fit_corner_model(
     img: &Plane,
     start: Vector2<f64>,
     u: Vector2<f64>,
     v: Vector2<f64>,
-    extent: f64,
+    reach: &Reach,
     sigma0: f64,
 ) -> Option<ModelFit> {
     let m = Matrix2::from_columns(&[u, v]);
@@ -197,6 +234,11 @@ pub(crate) fn fit_corner_model(
     let step = u.norm().min(v.norm());
     // Bounding box of the window parallelogram, clipped to the image (pixels outside are
     // simply not used; too few left and the fit is refused below).
+    let extent = reach
+        .pos_i
+        .max(reach.neg_i)
+        .max(reach.pos_j)
+        .max(reach.neg_j);
     let rx = extent * (u.x.abs() + v.x.abs());
     let ry = extent * (u.y.abs() + v.y.abs());
     if !start.x.is_finite() || !start.y.is_finite() || !(rx + ry).is_finite() {
@@ -218,7 +260,7 @@ pub(crate) fn fit_corner_model(
         while x <= x1 {
             let q = Vector2::new(x as f64, y as f64);
             let ab = minv * (q - start);
-            if ab.x.abs() <= extent && ab.y.abs() <= extent {
+            if reach.contains(ab.x, ab.y) {
                 pix.push((q, img.at(x as usize, y as usize) as f64));
             }
             x += stride;
@@ -358,4 +400,68 @@ fn model_terms(p: &[f64; 7], q: &Vector2<f64>) -> (f64, [f64; 5]) {
     // d z / d s = -z / s.
     let ds = -(de_dd1 * d1 + de_dd2 * d2) / p[6];
     (e, [dcx, dcy, de_dd1 * dd1_dth, de_dd2 * dd2_dth, ds])
+}
+
+/// The reach of a corner's refinement window: unlimited (`f64::INFINITY`) towards grid
+/// neighbours, and towards each `open` side (no grid corner there: `[+i, -i, +j, -j]`) as far
+/// as the two squares on that side stay what they are. Each of them is sampled outwards along
+/// its middle; where its grey level departs from its own by more than half of `contrast`, the
+/// square ends (a cut outer square meeting the margin or a frame, an occluder). The window stops
+/// a blur's width (3 px, at least 0.1 square) short of that. Squares at least 0.95 of a lattice
+/// step deep limit nothing: they are whole squares.
+pub(crate) fn square_reach(
+    img: &Plane,
+    corner: Vector2<f64>,
+    u: Vector2<f64>,
+    v: Vector2<f64>,
+    open: [bool; 4],
+    contrast: f64,
+) -> Reach {
+    let mut out = [f64::INFINITY; 4];
+    let dirs = [(u, v), (-u, v), (v, u), (-v, u)];
+    for (k, &(d, p)) in dirs.iter().enumerate() {
+        if !open[k] || contrast.is_nan() || contrast <= 0.0 {
+            continue;
+        }
+        let step_px = d.norm();
+        if step_px.is_nan() || step_px <= 0.0 {
+            continue;
+        }
+        let margin = (3.0 / step_px).max(0.1);
+        let sample = |t: f64, s: f64| -> f64 {
+            [-0.15, 0.0, 0.15]
+                .iter()
+                .map(|o| {
+                    let q = corner + t * d + (s * 0.5 + o) * p;
+                    img.bilinear(q.x, q.y) as f64
+                })
+                .sum::<f64>()
+                / 3.0
+        };
+        for s in [-1.0, 1.0] {
+            let own = (sample(0.15, s) + sample(0.2, s) + sample(0.25, s)) / 3.0;
+            let mut prev = (0.25, 0.0);
+            let mut t = 0.3;
+            while t <= 1.1 + 1e-9 {
+                let dev = (sample(t, s) - own).abs();
+                if dev > 0.5 * contrast {
+                    // Linear interpolation of where the deviation reaches half the contrast.
+                    let f = (0.5 * contrast - prev.1) / (dev - prev.1).max(1e-12);
+                    let t_end = prev.0 + f.clamp(0.0, 1.0) * (t - prev.0);
+                    if t_end < 0.95 {
+                        out[k] = out[k].min((t_end - margin).max(0.2));
+                    }
+                    break;
+                }
+                prev = (t, dev);
+                t += 0.05;
+            }
+        }
+    }
+    Reach {
+        pos_i: out[0],
+        neg_i: out[1],
+        pos_j: out[2],
+        neg_j: out[3],
+    }
 }

@@ -181,7 +181,8 @@ impl Projector for Spherical {
     }
 }
 
-/// A printed board: inner corners, squares, white margin, grey levels.
+/// A printed board: inner corners, squares, white margin, grey levels; optionally outer squares
+/// cut short, and a frame and a panel around the margin (boards as printed and mounted).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct BoardModel {
     pub cols: usize,
@@ -190,6 +191,15 @@ pub(crate) struct BoardModel {
     pub margin_m: f64,
     pub dark: f64,
     pub light: f64,
+    /// Depth of the outer row of squares, as a fraction of a square (1: whole squares; OpenCV's
+    /// sample board is about 0.5).
+    pub outer_frac: f64,
+    /// A band of grey `frame` and width `frame_m` around the margin.
+    pub frame_m: f64,
+    pub frame: f64,
+    /// Then a band of grey `panel` and width `panel_m` (the panel the print is glued on).
+    pub panel_m: f64,
+    pub panel: f64,
 }
 
 impl BoardModel {
@@ -201,21 +211,36 @@ impl BoardModel {
             margin_m: 0.03,
             dark,
             light,
+            outer_frac: 1.0,
+            frame_m: 0.0,
+            frame: dark,
+            panel_m: 0.0,
+            panel: 0.5,
         }
     }
 
-    /// Region id at board-plane point (x, y): square index, margin (-1) or off the board
-    /// (-2); and the grey level (None off the board).
+    /// Half-width of the surround beyond the squares.
+    fn surround_m(&self) -> f64 {
+        self.margin_m + self.frame_m + self.panel_m
+    }
+
+    /// Region id at board-plane point (x, y): square index, margin (-1), frame (-3), panel
+    /// (-4) or off the board (-2); and the grey level (None off the board).
     fn sample(&self, x: f64, y: f64) -> (i64, Option<f64>) {
         let s = self.square_m;
-        let (x0, x1) = (-s, self.cols as f64 * s);
-        let (y0, y1) = (-s, self.rows as f64 * s);
-        if x < x0 - self.margin_m
-            || x > x1 + self.margin_m
-            || y < y0 - self.margin_m
-            || y > y1 + self.margin_m
-        {
+        let cut = s * self.outer_frac;
+        let (x0, x1) = (-cut, (self.cols - 1) as f64 * s + cut);
+        let (y0, y1) = (-cut, (self.rows - 1) as f64 * s + cut);
+        // Distance outside the squares' rectangle (Chebyshev: bands are rectangular rings).
+        let out = (x0 - x).max(x - x1).max(y0 - y).max(y - y1);
+        if out > self.surround_m() {
             return (-2, None);
+        }
+        if out > self.margin_m + self.frame_m {
+            return (-4, Some(self.panel));
+        }
+        if out > self.margin_m {
+            return (-3, Some(self.frame));
         }
         if x < x0 || x >= x1 || y < y0 || y >= y1 {
             return (-1, Some(self.light));
@@ -232,8 +257,9 @@ impl BoardModel {
     /// The outline (with margin) as board-plane points, for bounding boxes.
     fn outline(&self) -> Vec<Vector2<f64>> {
         let s = self.square_m;
-        let (x0, x1) = (-s - self.margin_m, self.cols as f64 * s + self.margin_m);
-        let (y0, y1) = (-s - self.margin_m, self.rows as f64 * s + self.margin_m);
+        let e = s * self.outer_frac + self.surround_m();
+        let (x0, x1) = (-e, (self.cols - 1) as f64 * s + e);
+        let (y0, y1) = (-e, (self.rows - 1) as f64 * s + e);
         let mut pts = Vec::new();
         for k in 0..=40 {
             let t = k as f64 / 40.0;
@@ -513,6 +539,8 @@ pub(crate) struct CameraScene {
     /// Blocky random texture patches (x0, y0, size, cell) drawn behind the boards.
     pub textures: Vec<(usize, usize, usize, usize)>,
     pub noise_sigma: f64,
+    /// Gaussian blur (pixels) of the rendered scene before the noise: defocus, motion.
+    pub blur_sigma: f64,
 }
 
 /// A room-like background: wall with a gradient and floor with tile lines.
@@ -565,6 +593,11 @@ pub(crate) fn render_camera(
     }
     for p in &scene.occluders {
         p.draw(&mut img, w, h);
+    }
+    if scene.blur_sigma > 0.0 {
+        let sharp =
+            ImageBuffer::<Luma<f32>, _>::from_raw(w as u32, h as u32, img).expect("size matches");
+        img = imageproc::filter::gaussian_blur_f32(&sharp, scene.blur_sigma as f32).into_raw();
     }
     finish(img, w, h, scene.noise_sigma, rng)
 }

@@ -928,3 +928,114 @@ fn simulator_fixtures() {
         }
     }
 }
+
+/// Boards as printed and mounted: outer squares cut to half a square (as on OpenCV's sample
+/// board), a thick dark frame round the pattern (with and without a white gap), a wide white
+/// border, a larger grey panel; blurred and noisy. The full grid must be found, placed as the
+/// truth, and refined to a fraction of a pixel; a half-turn-symmetric 7x5 board with a dark
+/// frame gives exactly its two placements, the truth among them.
+#[test]
+fn boards_as_printed_are_found_whole_and_placed() {
+    let cam = DistortedPinhole::rig_camera();
+    let base = BoardModel::paper(0.08, 0.85);
+    let cases = [
+        (
+            "cut outer squares, narrow margin, grey panel",
+            BoardModel {
+                outer_frac: 0.5,
+                margin_m: 0.008,
+                panel_m: 0.06,
+                panel: 0.45,
+                ..base
+            },
+        ),
+        (
+            "thick dark frame after a white gap",
+            BoardModel {
+                margin_m: 0.015,
+                frame_m: 0.05,
+                frame: 0.06,
+                ..base
+            },
+        ),
+        (
+            "dark frame touching the squares, cut outer squares",
+            BoardModel {
+                outer_frac: 0.6,
+                margin_m: 0.0,
+                frame_m: 0.04,
+                frame: 0.1,
+                panel_m: 0.05,
+                panel: 0.6,
+                ..base
+            },
+        ),
+        (
+            "wide white border on a larger grey panel",
+            BoardModel {
+                margin_m: 0.12,
+                panel_m: 0.1,
+                panel: 0.35,
+                ..base
+            },
+        ),
+        (
+            "7x5 board, dark frame, symmetric under a half turn",
+            BoardModel {
+                cols: 7,
+                rows: 5,
+                margin_m: 0.01,
+                frame_m: 0.05,
+                frame: 0.05,
+                ..base
+            },
+        ),
+    ];
+    for (k, (what, board)) in cases.iter().enumerate() {
+        for seed in [1u64, 2] {
+            let seed = 300 + 10 * k as u64 + seed;
+            let mut rng = rng(seed);
+            let spec = BoardSpec {
+                inner_cols: board.cols,
+                inner_rows: board.rows,
+                square_m: board.square_m,
+            };
+            let dist = if seed.is_multiple_of(2) {
+                (1.4, 2.2)
+            } else {
+                (2.2, 3.2)
+            };
+            let pb = PlacedBoard {
+                board: *board,
+                sensor_from_board: camera_board_pose(&mut rng, &cam, board, dist),
+            };
+            let scene = CameraScene {
+                boards: vec![pb],
+                clutter: clutter(&mut rng, cam.w, cam.h, 20),
+                noise_sigma: 3.0 / 255.0,
+                blur_sigma: if seed.is_multiple_of(2) { 1.5 } else { 1.0 },
+                ..Default::default()
+            };
+            let scene = without_clutter_on(scene, &pb, &cam);
+            let img = render_camera(&cam, &scene, &mut rng);
+            let truth = pb.truth(&cam);
+            let what = format!("{what} (seed {seed})");
+            let det = detect_checkerboard(&img, &spec, &DetectOptions::camera())
+                .unwrap_or_else(|e| panic!("{what}: {e}"));
+            let e = evaluate(&det, &truth);
+            assert_no_false(&e, &what);
+            assert_eq!(det.corners.len(), truth.len(), "{what}: {e:?}");
+            let pl = det.placements(&spec);
+            let symmetric = (board.cols + board.rows) % 2 == 0;
+            assert_eq!(pl.len(), if symmetric { 2 } else { 1 }, "{what}: {pl:?}");
+            assert!(pl.contains(&e.truth_placement.unwrap()), "{what}: {pl:?}");
+            assert!(e.rms_px < 0.15, "{what}: rms {:.3} px", e.rms_px);
+            eprintln!(
+                "{what}: {} corners, rms {:.4} px, max {:.4} px",
+                det.corners.len(),
+                e.rms_px,
+                e.max_px
+            );
+        }
+    }
+}

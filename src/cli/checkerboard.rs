@@ -141,18 +141,23 @@ pub fn run_calibrate_intrinsics(
                 continue;
             }
         };
-        let placements = det.placements(&spec);
-        if placements.len() != 1 {
+        // Intrinsics need each view's corners on a consistent board plane, not which corner
+        // of the physical board they are: every placement is a rotation (handedness is kept)
+        // plus a shift of the board frame, which the view's own pose absorbs. So a board that
+        // is symmetric under a half turn (even x even squares, e.g. 7x5 inner corners) or a
+        // partial grid is as good as a unique placement here.
+        let Some(&p) = det.placements(&spec).first() else {
             skipped.push((
                 path.display().to_string(),
                 format!(
-                    "only part of the board is visible ({} corners) and its place on the board is ambiguous",
-                    det.corners.len()
+                    "the grid found ({} corners) does not fit a {}x{} board",
+                    det.corners.len(),
+                    spec.inner_cols,
+                    spec.inner_rows
                 ),
             ));
             continue;
-        }
-        let p = placements[0];
+        };
         let (object, pixels) = det
             .corners
             .iter()
