@@ -2,14 +2,23 @@
 //! nodes, express and dense capsules), decoded by a pure state machine that never trusts the
 //! bytes.
 //!
-//! Beyond Slamtec's SDK (reference section 1.10), which cuts a loop stream into fixed-size
-//! records with two framing bits per standard node, this decoder:
-//! - checks every standard node for plausibility (angle below 360 degrees, angles advancing by
-//!   a bounded step, the start flag only at the wrap), so junk bytes cannot fake a new scan;
-//! - after a failed check, hunts byte by byte for three consecutive nodes that agree with one
-//!   another before it locks again, and counts the bytes it skipped and the resyncs;
-//! - recognises, while hunting, a new response descriptor or a host request, so a capture with
-//!   host commands interleaved (or a device that was stopped and restarted) decodes offline.
+//! Slamtec's SDK (reference section 1.10) cuts a loop stream into fixed-size records and keeps
+//! every standard node whose two framing bits are right. This decoder keeps every such node
+//! too, and beyond the SDK:
+//! - a node with no return (distance 0) is kept, but its angle field is not trusted: real A1
+//!   firmware sends such nodes with angles out of sequence by several to tens of degrees. It
+//!   waits for the next node with a range and is placed between its neighbours, so it becomes a
+//!   no-return ray of its revolution;
+//! - every node with a range is checked for plausibility (angle below 360 degrees, advancing by
+//!   a bounded step from the last node with a range, the start flag only at the wrap), so junk
+//!   bytes cannot fake a new scan. A node that fails, framing or plausibility, while the records
+//!   after it frame and agree, costs that node alone;
+//! - when the record boundaries are lost it hunts byte by byte for a run of nodes that frame
+//!   and agree with one another before it locks again, and counts the bytes it skipped and the
+//!   resyncs;
+//! - it recognises, while hunting, a new response descriptor or a host request, so a capture
+//!   with host commands interleaved (or a device that was stopped and restarted) decodes
+//!   offline.
 
 use crate::rplidar::protocol::{
     DESCRIPTOR_LEN, DESCRIPTOR_SYNC, Descriptor, Request, RequestParse, SYNC, SendMode, ans,
@@ -18,12 +27,40 @@ use crate::rplidar::protocol::{
 
 /// Full circle in the standard node's Q6 degrees.
 const FULL_CIRCLE_Q6: u32 = 360 * 64;
-/// Largest angle step accepted between consecutive standard nodes of a locked stream: wide
-/// enough for a few dropped nodes, far below the 360 degrees a random angle spreads over.
+/// Largest angle step accepted between consecutive standard nodes with a range of a locked
+/// stream: wide enough for a few dropped nodes, far below the 360 degrees a random angle
+/// spreads over.
 const MAX_NODE_STEP_Q6: u32 = 10 * 64;
-/// While hunting, four candidate nodes must each advance by at most this much, by steps that
-/// agree (a real stream advances by one nearly constant step; misaligned bytes do not).
+/// Each node between two nodes with a range (no return, or dropped alone) widens the step
+/// accepted between them by this much.
+const MAX_GAP_STEP_Q6: u32 = 5 * 64;
+/// While hunting, four candidate nodes with a range must each advance by at most this much a
+/// node, by steps that agree (a real stream advances by one nearly constant step; misaligned
+/// bytes do not).
 const MAX_HUNT_STEP_Q6: u32 = 5 * 64;
+/// Nodes with a range the hunt wants in agreement before it locks...
+const HUNT_RANGED: usize = 4;
+/// ...among at most this many consecutive framed records; that many framed records in a row
+/// lock even with fewer returns (random bytes frame one record in four).
+const HUNT_MAX_RECORDS: usize = 12;
+/// Records after a failed node that must frame and agree for it to be dropped alone.
+const LOOKAHEAD_RECORDS: usize = 3;
+/// Zero-distance nodes are held for the next node with a range to place them, up to a
+/// revolution's worth (by the usual step; this many while no step is known, and at least the
+/// minimum): a device that sees nothing for a whole turn still delivers its revolutions, placed
+/// ahead by the usual step.
+const PENDING_ZEROS_UNKNOWN_STEP: usize = 1024;
+const MIN_PENDING_ZEROS: usize = 64;
+/// Zeros placed ahead of the last node alone reach the start flag among them this short of the
+/// wrap and it is still believed (degrees): the step may have drifted over a long stretch.
+const FLUSH_START_SLACK_DEG: f64 = 36.0;
+/// Placement ahead or back from one neighbour uses this share of the usual step: short of the
+/// true angles rather than past the next node.
+const EXTRAPOLATION_SHARE: f64 = 0.95;
+/// Spacing of zero-distance nodes placed from one neighbour before any step is known (degrees).
+const UNKNOWN_STEP_DEG: f64 = 1.0 / 64.0;
+/// How far below the wrap zero-distance nodes before a start flag are kept (degrees).
+const BEFORE_WRAP_DEG: f64 = 1.0 / 128.0;
 /// While hunting soon after losing lock, the first candidate must lie within this much ahead
 /// of the last good node; after [`HUNT_CONTINUITY_BYTES`] skipped bytes any angle may come.
 const MAX_HUNT_GAP_Q6: u32 = 45 * 64;
@@ -136,7 +173,19 @@ pub struct ResponseDecoder {
     /// Stream offset of `buf[0]`.
     buf_offset: u64,
     state: State,
+    /// Angle of the last standard node with a range (the last trusted angle).
     last_node_q6: Option<u32>,
+    /// Records since that node (no-return nodes, nodes dropped alone).
+    since_ranged: u32,
+    /// Zero-distance nodes waiting for the next node with a range to place them.
+    pending_zeros: Vec<Sample>,
+    /// Where the last zero-distance node placed ahead of its neighbours went (degrees): the
+    /// anchor for the next ones, which the angle plausibility never uses.
+    placed_anchor_deg: Option<f64>,
+    /// The usual angle step between consecutive standard nodes (Q6 degrees, a running mean).
+    node_step_q6: Option<f32>,
+    /// Lock was just regained: a start flag is believed only near 0 degrees.
+    just_regained: bool,
     last_sample_q6: Option<u32>,
     pending_capsule: Option<PendingCapsule>,
     /// The span of the last capsule decoded from its successor (Q6 degrees).
@@ -164,6 +213,11 @@ impl ResponseDecoder {
             buf_offset: 0,
             state: State::AwaitDescriptor,
             last_node_q6: None,
+            since_ranged: 0,
+            pending_zeros: Vec::new(),
+            placed_anchor_deg: None,
+            node_step_q6: None,
+            just_regained: false,
             last_sample_q6: None,
             pending_capsule: None,
             capsule_step_q6: None,
@@ -197,8 +251,19 @@ impl ResponseDecoder {
     pub fn command_sent(&mut self) {
         self.state = State::AwaitDescriptor;
         self.pending_capsule = None;
-        self.last_node_q6 = None;
         self.last_sample_q6 = None;
+        // Zero-distance nodes still waiting belong to a revolution the restart abandons.
+        self.reset_nodes();
+    }
+
+    /// Forgets the standard-node sequence (a new loop, a command, a restart).
+    fn reset_nodes(&mut self) {
+        self.last_node_q6 = None;
+        self.since_ranged = 0;
+        self.pending_zeros.clear();
+        self.placed_anchor_deg = None;
+        self.node_step_q6 = None;
+        self.just_regained = false;
     }
 
     /// Decodes `bytes`, appending samples and events.
@@ -212,6 +277,8 @@ impl ResponseDecoder {
     /// End of stream: whatever is left cannot complete; it is counted as skipped.
     pub fn finish(&mut self, samples: &mut Vec<Sample>, events: &mut Vec<Event>) {
         let consumed = self.run(samples, events, true);
+        // Zero-distance nodes at the very end have no next neighbour: placed from the last.
+        self.flush_zeros(samples);
         let left = self.buf.len() - consumed;
         self.stats.skipped_bytes += left as u64;
         self.buf_offset += self.buf.len() as u64;
@@ -274,16 +341,17 @@ impl ResponseDecoder {
                     if data_type == ans::MEASUREMENT {
                         // The hot path: decode a run of locked nodes without leaving the loop.
                         if locked {
-                            pos = self.decode_nodes(pos, samples);
+                            let waiting;
+                            (pos, waiting) = self.decode_nodes(pos, samples, at_end);
                             if !matches!(self.state, State::Loop { locked: true, .. }) {
                                 continue;
                             }
-                            if self.buf.len() - pos < record_len {
+                            if waiting || self.buf.len() - pos < record_len {
                                 return pos;
                             }
                             continue;
                         }
-                        match self.hunt_node(pos, samples, events, at_end) {
+                        match self.hunt_node(pos, samples.len(), events, at_end) {
                             Hunt::Found(n) => pos += n,
                             Hunt::NeedMore => return pos,
                             Hunt::Skip => {
@@ -354,8 +422,8 @@ impl ResponseDecoder {
             let offset = self.buf_offset + pos as u64;
             self.pending_capsule = None;
             self.capsule_step_q6 = None;
-            self.last_node_q6 = None;
             self.last_sample_q6 = None;
+            self.reset_nodes();
             match d.mode {
                 SendMode::Single => self.state = State::Single(d),
                 SendMode::Loop => {
@@ -392,47 +460,189 @@ impl ResponseDecoder {
         }
     }
 
-    /// Decodes consecutive locked standard nodes from `pos`; returns the new position. Leaves
-    /// the loop unlocked at the first implausible node.
-    fn decode_nodes(&mut self, mut pos: usize, samples: &mut Vec<Sample>) -> usize {
-        let buf = &self.buf;
-        let mut last = self.last_node_q6;
-        let mut decoded = 0u64;
-        let mut failed = false;
-        while pos + 5 <= buf.len() {
-            let node = [
-                buf[pos],
-                buf[pos + 1],
-                buf[pos + 2],
-                buf[pos + 3],
-                buf[pos + 4],
-            ];
-            match check_node(&node, last) {
-                Some(s) => {
-                    last = Some(s.0);
-                    samples.push(s.1);
-                    decoded += 1;
+    /// Decodes locked standard nodes from `pos`. Returns the new position, and whether it
+    /// stopped only to wait for the bytes that tell a bad node from lost record boundaries.
+    /// Leaves the loop unlocked where the boundaries are lost.
+    fn decode_nodes(
+        &mut self,
+        mut pos: usize,
+        samples: &mut Vec<Sample>,
+        at_end: bool,
+    ) -> (usize, bool) {
+        while pos + 5 <= self.buf.len() {
+            let node = frame_node(&self.buf[pos..pos + 5]);
+            match node {
+                Some(n) if n.dist_q2 == 0 => {
+                    self.since_ranged += 1;
+                    self.pending_zeros.push(n.sample());
+                    if self.pending_zeros.len() >= MIN_PENDING_ZEROS
+                        && self.pending_zeros.len() >= self.max_pending_zeros()
+                    {
+                        self.flush_zeros(samples);
+                    }
+                    pos += 5;
+                    continue;
+                }
+                Some(n) if plausible(&n, self.last_node_q6, self.since_ranged) => {
+                    self.emit_ranged(n, samples);
+                    pos += 5;
+                    continue;
+                }
+                _ => {}
+            }
+            let framed = node.is_some();
+            match self.lone_bad_node(pos, at_end) {
+                None => return (pos, true),
+                Some(true) => {
+                    // The records after it agree: this node alone is bad.
+                    if framed {
+                        self.stats.implausible_records += 1;
+                    }
+                    self.stats.skipped_bytes += 5;
+                    self.since_ranged += 1;
                     pos += 5;
                 }
-                None => {
-                    failed = true;
-                    break;
+                Some(false) => {
+                    if framed {
+                        self.stats.implausible_records += 1;
+                    }
+                    // What waits is placed from the last good node before hunting.
+                    self.flush_zeros(samples);
+                    self.set_locked(false);
+                    return (pos, false);
                 }
             }
         }
-        self.last_node_q6 = last;
-        self.stats.samples += decoded;
-        if failed {
-            self.stats.implausible_records += 1;
-            self.set_locked(false);
+        (pos, false)
+    }
+
+    /// A node with a range that passed the checks: places the zero-distance nodes before it
+    /// between it and the last node, and emits them and it.
+    fn emit_ranged(&mut self, mut n: Node, samples: &mut Vec<Sample>) {
+        if self.just_regained && n.start && !near_zero(n.angle_q6) {
+            n.start = false;
         }
-        pos
+        if !self.pending_zeros.is_empty() {
+            let to = n.angle_q6 as f64 / 64.0;
+            let from = match self.placed_anchor_deg {
+                // Zeros placed ahead went past this node (the motor slowed): start afresh
+                // from this node rather than cross the circle.
+                Some(v) if (to - v).rem_euclid(360.0) > 180.0 => None,
+                Some(v) => Some(v),
+                None => self.last_node_q6.map(|a| a as f64 / 64.0),
+            };
+            let step = self.extrapolation_step_deg();
+            let anywhere = self.start_believed_anywhere();
+            place_zeros(
+                &mut self.pending_zeros,
+                from,
+                Some((to, n.start)),
+                step,
+                anywhere,
+            );
+            self.stats.samples += self.pending_zeros.len() as u64;
+            samples.append(&mut self.pending_zeros);
+        }
+        if let Some(last) = self.last_node_q6
+            && self.since_ranged < 4
+        {
+            let step = forward_q6(last, n.angle_q6);
+            if step <= MAX_NODE_STEP_Q6 {
+                let per_node = step as f32 / (self.since_ranged + 1) as f32;
+                self.node_step_q6 = Some(match self.node_step_q6 {
+                    Some(s) => s + (per_node - s) / 16.0,
+                    None => per_node,
+                });
+            }
+        }
+        self.last_node_q6 = Some(n.angle_q6);
+        self.since_ranged = 0;
+        self.placed_anchor_deg = None;
+        self.just_regained = false;
+        self.stats.samples += 1;
+        samples.push(n.sample());
+    }
+
+    /// Places and emits the zero-distance nodes waiting, from the last node alone (no next
+    /// neighbour is coming soon, or the stream ends or loses lock).
+    fn flush_zeros(&mut self, samples: &mut Vec<Sample>) {
+        if self.pending_zeros.is_empty() {
+            return;
+        }
+        let from = self
+            .placed_anchor_deg
+            .or(self.last_node_q6.map(|a| a as f64 / 64.0));
+        let step = self.extrapolation_step_deg();
+        let anywhere = self.start_believed_anywhere();
+        place_zeros(&mut self.pending_zeros, from, None, step, anywhere);
+        if from.is_some() {
+            self.placed_anchor_deg = self.pending_zeros.last().map(|s| s.angle_deg as f64);
+        }
+        self.stats.samples += self.pending_zeros.len() as u64;
+        samples.append(&mut self.pending_zeros);
+    }
+
+    /// A revolution's worth of nodes at the usual step.
+    fn max_pending_zeros(&self) -> usize {
+        self.node_step_q6
+            .map_or(PENDING_ZEROS_UNKNOWN_STEP, |s| {
+                (FULL_CIRCLE_Q6 as f32 / s.max(1.0)) as usize
+            })
+            .clamp(
+                MIN_PENDING_ZEROS,
+                crate::rplidar::scan::MAX_SAMPLES_PER_SCAN / 2,
+            )
+    }
+
+    fn extrapolation_step_deg(&self) -> f64 {
+        self.node_step_q6
+            .map_or(UNKNOWN_STEP_DEG, |s| EXTRAPOLATION_SHARE * s as f64 / 64.0)
+    }
+
+    /// At the start of a loop, as for a node with a range, a start flag is believed at any
+    /// angle; after a loss only near 0 degrees.
+    fn start_believed_anywhere(&self) -> bool {
+        self.last_node_q6.is_none() && self.placed_anchor_deg.is_none() && !self.just_regained
+    }
+
+    /// After the node at `pos` failed: `Some(true)` if the records after it frame and agree
+    /// with the last good node (the node alone is bad), `Some(false)` if the boundaries are
+    /// lost (or a descriptor or request may start here), `None` to wait for more bytes.
+    fn lone_bad_node(&self, pos: usize, at_end: bool) -> Option<bool> {
+        let b = &self.buf[pos..];
+        if b[0] == SYNC
+            && (b.len() < 2
+                || b[1] == DESCRIPTOR_SYNC
+                || (self.accept_commands && !matches!(parse_request(b), RequestParse::Invalid)))
+        {
+            return Some(false);
+        }
+        if b.len() < 5 * (1 + LOOKAHEAD_RECORDS) && !at_end {
+            return None;
+        }
+        let mut last = self.last_node_q6;
+        let mut gap = self.since_ranged + 1;
+        for r in b[5..].chunks_exact(5).take(LOOKAHEAD_RECORDS) {
+            let Some(n) = frame_node(r) else {
+                return Some(false);
+            };
+            if n.dist_q2 == 0 {
+                gap += 1;
+                continue;
+            }
+            if !plausible(&n, last, gap) {
+                return Some(false);
+            }
+            last = Some(n.angle_q6);
+            gap = 0;
+        }
+        Some(true)
     }
 
     fn hunt_node(
         &mut self,
         pos: usize,
-        samples: &mut Vec<Sample>,
+        at_sample: usize,
         events: &mut Vec<Event>,
         at_end: bool,
     ) -> Hunt {
@@ -441,58 +651,83 @@ impl ResponseDecoder {
             return Hunt::NeedMore;
         }
         if b[0] == SYNC {
-            match self.try_descriptor_or_command(pos, samples.len(), events) {
+            match self.try_descriptor_or_command(pos, at_sample, events) {
                 Some(Some(n)) => return Hunt::Found(n),
                 Some(None) if !at_end => return Hunt::NeedMore,
                 _ => {}
             }
         }
         let b = &self.buf[pos..];
-        // Four nodes that agree with each other, and soon after a loss with the last good node.
-        if b.len() < 20 {
-            if !at_end {
-                return Hunt::NeedMore;
-            }
-            return Hunt::Skip;
+        if b.len() < 5 * HUNT_MAX_RECORDS && !at_end {
+            return Hunt::NeedMore;
         }
-        let node = |k: usize| -> [u8; 5] { b[5 * k..5 * k + 5].try_into().expect("5 bytes") };
-        let Some((a0, s0)) = check_node(&node(0), None) else {
-            return Hunt::Skip;
-        };
-        if let Some(last) = self.last_node_q6
-            && self.hunt_skipped < HUNT_CONTINUITY_BYTES
-            && forward_q6(last, a0) > MAX_HUNT_GAP_Q6
-        {
-            return Hunt::Skip;
-        }
-        let mut prev = a0;
-        let mut first_step = None;
-        for k in 1..4 {
-            let Some((a, _)) = check_node(&node(k), Some(prev)) else {
+        // Consecutive records that all frame; those with a range advance by one steady step
+        // (no-return nodes between them count as nodes, their angles as nothing) and, soon
+        // after a loss, start near the last good node.
+        let continuity = self
+            .last_node_q6
+            .filter(|_| self.hunt_skipped < HUNT_CONTINUITY_BYTES);
+        let mut prev: Option<u32> = None;
+        let mut gap = 0u32;
+        let mut per_node_step: Option<u32> = None;
+        let mut ranged = 0usize;
+        let mut framed = 0usize;
+        for r in b.chunks_exact(5).take(HUNT_MAX_RECORDS) {
+            let Some(n) = frame_node(r) else {
                 return Hunt::Skip;
             };
-            let step = forward_q6(prev, a);
-            if !(1..=MAX_HUNT_STEP_Q6).contains(&step) {
+            framed += 1;
+            if n.dist_q2 == 0 {
+                gap += 1;
+                continue;
+            }
+            if n.angle_q6 >= FULL_CIRCLE_Q6 {
                 return Hunt::Skip;
             }
-            match first_step {
-                None => first_step = Some(step),
-                Some(f) if step.abs_diff(f) > (f / 4).max(4) => return Hunt::Skip,
-                Some(_) => {}
+            match prev {
+                None => {
+                    if let Some(last) = continuity
+                        && forward_q6(last, n.angle_q6) > MAX_HUNT_GAP_Q6 + gap * MAX_HUNT_STEP_Q6
+                    {
+                        return Hunt::Skip;
+                    }
+                }
+                Some(p) => {
+                    let step = forward_q6(p, n.angle_q6);
+                    let nodes = gap + 1;
+                    if step < nodes || step > nodes * MAX_HUNT_STEP_Q6 {
+                        return Hunt::Skip;
+                    }
+                    if n.start && n.angle_q6 >= p && !near_zero(n.angle_q6) {
+                        return Hunt::Skip;
+                    }
+                    let per = step / nodes;
+                    match per_node_step {
+                        None => per_node_step = Some(per),
+                        Some(f) if per.abs_diff(f) > (f / 4).max(4) => return Hunt::Skip,
+                        Some(_) => {}
+                    }
+                }
             }
-            prev = a;
+            prev = Some(n.angle_q6);
+            gap = 0;
+            ranged += 1;
+            if ranged >= HUNT_RANGED {
+                break;
+            }
         }
-        // A start flag right after regaining lock is believed only near 0 degrees.
-        let mut s0 = s0;
-        if s0.start && !near_zero(a0) {
-            s0.start = false;
+        if ranged < HUNT_RANGED && framed < HUNT_MAX_RECORDS {
+            return Hunt::Skip;
         }
+        // Lock here: the locked decoder takes these records from the first (its checks are
+        // looser than the ones above, so it makes progress), with no trusted angle yet.
         self.regained();
-        self.last_node_q6 = Some(a0);
-        self.stats.samples += 1;
-        samples.push(s0);
+        self.last_node_q6 = None;
+        self.since_ranged = 0;
+        self.placed_anchor_deg = None;
+        self.just_regained = true;
         self.set_locked(true);
-        Hunt::Found(5)
+        Hunt::Found(0)
     }
 
     fn on_capsule(&mut self, data_type: u8, rec: Vec<u8>, samples: &mut Vec<Sample>) {
@@ -590,10 +825,30 @@ fn near_zero(a: u32) -> bool {
     !(START_FLAG_WINDOW_Q6..=FULL_CIRCLE_Q6 - START_FLAG_WINDOW_Q6).contains(&a)
 }
 
-/// Framing and plausibility of one standard node after the node at `last` (Q6 degrees).
-/// Returns its angle in Q6 and the sample.
+/// One standard node as its fields say.
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    angle_q6: u32,
+    dist_q2: u16,
+    quality: u8,
+    start: bool,
+}
+
+impl Node {
+    fn sample(&self) -> Sample {
+        Sample {
+            angle_deg: self.angle_q6 as f32 / 64.0,
+            distance_mm: self.dist_q2 as f32 / 4.0,
+            quality: self.quality,
+            start: self.start,
+        }
+    }
+}
+
+/// The SDK's framing of one standard node (`n` holds 5 bytes): the start flag and its inverse
+/// differ, and the check bit is set.
 #[inline]
-fn check_node(n: &[u8; 5], last: Option<u32>) -> Option<(u32, Sample)> {
+fn frame_node(n: &[u8]) -> Option<Node> {
     let b0 = n[0];
     let start = b0 & 1 != 0;
     if start == (b0 & 2 != 0) {
@@ -603,30 +858,118 @@ fn check_node(n: &[u8; 5], last: Option<u32>) -> Option<(u32, Sample)> {
     if angle_word & 1 == 0 {
         return None;
     }
-    let angle_q6 = (angle_word >> 1) as u32;
-    if angle_q6 >= FULL_CIRCLE_Q6 {
-        return None;
+    Some(Node {
+        angle_q6: (angle_word >> 1) as u32,
+        dist_q2: u16::from_le_bytes([n[3], n[4]]),
+        quality: b0 >> 2,
+        start,
+    })
+}
+
+/// Plausibility of a node with a range after the last node with a range, at `last` (Q6
+/// degrees), `gap` records before.
+#[inline]
+fn plausible(n: &Node, last: Option<u32>, gap: u32) -> bool {
+    if n.angle_q6 >= FULL_CIRCLE_Q6 {
+        return false;
     }
-    if let Some(last) = last {
-        let step = forward_q6(last, angle_q6);
-        if step > MAX_NODE_STEP_Q6 {
-            return None;
+    let Some(last) = last else {
+        return true;
+    };
+    if forward_q6(last, n.angle_q6) > MAX_NODE_STEP_Q6 + gap * MAX_GAP_STEP_Q6 {
+        return false;
+    }
+    let wrapped = n.angle_q6 < last;
+    !(n.start && !wrapped && !near_zero(n.angle_q6))
+}
+
+/// Gives zero-distance samples (in stream order) the angles their neighbours imply: evenly
+/// between the node before them (`from`, degrees) and the node with a range after them (`to`:
+/// its angle and start flag), or by `step_deg` a node ahead of the one or back from the other
+/// when only one is known; with neither, their own angle fields are all there is.
+///
+/// A start flag among them is believed where the span crosses 0 degrees (placed ahead alone:
+/// comes near it), near 0 degrees, or anywhere if `start_anywhere`; the wrap is then put at it (the nodes before it stay below
+/// 360 degrees), as it is put before a node with a range that carries the flag.
+fn place_zeros(
+    zeros: &mut [Sample],
+    from: Option<f64>,
+    to: Option<(f64, bool)>,
+    step_deg: f64,
+    start_anywhere: bool,
+) {
+    let k = zeros.len();
+    if k == 0 {
+        return;
+    }
+    // Unwrapped positions, and the ends of the span they lie in.
+    let (lo, hi, mut pos): (f64, f64, Vec<f64>) = match (from, to) {
+        (Some(a), Some((b, _))) => {
+            let span = (b - a).rem_euclid(360.0);
+            let pos = (1..=k)
+                .map(|j| a + span * j as f64 / (k + 1) as f64)
+                .collect();
+            (a, a + span, pos)
         }
-        let wrapped = angle_q6 < last;
-        if start && !wrapped && !near_zero(angle_q6) {
-            return None;
+        (Some(a), None) => {
+            let pos = (1..=k).map(|j| a + step_deg * j as f64).collect();
+            (a, a + step_deg * (k + 1) as f64, pos)
+        }
+        (None, Some((b, _))) => {
+            let mut lo = b - step_deg * (k + 1) as f64;
+            let mut hi = b;
+            if lo < 0.0 {
+                lo += 360.0;
+                hi += 360.0;
+            }
+            let pos = (1..=k).map(|j| lo + step_deg * j as f64).collect();
+            (lo, hi, pos)
+        }
+        (None, None) => {
+            let pos: Vec<f64> = zeros.iter().map(|z| z.angle_deg as f64).collect();
+            (0.0, 0.0, pos)
+        }
+    };
+    let wrap = ((lo / 360.0).floor() + 1.0) * 360.0;
+    let slack = if to.is_none() {
+        FLUSH_START_SLACK_DEG
+    } else {
+        0.0
+    };
+    let crossing = (from.is_some() || to.is_some()) && hi + slack >= wrap;
+    let mut split = None;
+    for (j, z) in zeros.iter_mut().enumerate() {
+        if z.start {
+            let believed = split.is_none() && (crossing || start_anywhere || near_zero_deg(pos[j]));
+            if believed {
+                split = Some(j);
+            } else {
+                z.start = false;
+            }
         }
     }
-    let dist_q2 = u16::from_le_bytes([n[3], n[4]]);
-    Some((
-        angle_q6,
-        Sample {
-            angle_deg: angle_q6 as f32 / 64.0,
-            distance_mm: dist_q2 as f32 / 4.0,
-            quality: b0 >> 2,
-            start,
-        },
-    ))
+    if split.is_none() && to.is_some_and(|t| t.1) {
+        split = Some(k);
+    }
+    if crossing && let Some(s) = split {
+        for (j, p) in pos.iter_mut().enumerate() {
+            *p = if j < s {
+                p.min(wrap - BEFORE_WRAP_DEG)
+            } else {
+                p.max(wrap)
+            };
+        }
+    }
+    for (z, p) in zeros.iter_mut().zip(pos) {
+        let a = p.rem_euclid(360.0) as f32;
+        z.angle_deg = if a >= 360.0 { 0.0 } else { a };
+    }
+}
+
+fn near_zero_deg(a: f64) -> bool {
+    let a = a.rem_euclid(360.0);
+    let window = START_FLAG_WINDOW_Q6 as f64 / 64.0;
+    !(window..=360.0 - window).contains(&a)
 }
 
 /// Sync nibbles `A`, `5` and the XOR checksum of every byte after the first two.
@@ -960,5 +1303,214 @@ mod tests {
                 .any(|x| matches!(x, Event::Reply { payload, .. } if payload[0] == 0x18))
         );
         assert_eq!(stats.skipped_bytes, 0, "{stats:?}");
+    }
+
+    /// Slamtec's SDK framing, written from reference sections 1.10 and 1.7, not from this
+    /// decoder: the loop bytes are cut into 5-byte nodes; byte 0 must have bit 0 != bit 1 (else
+    /// it is dropped), byte 1 must have bit 0 set (else the node restarts and that byte is
+    /// dropped); a node with S = 1 publishes the scan in progress and starts the next, and
+    /// nodes before the first S are dropped. The published scans, as (angle Q6, distance Q2,
+    /// quality) per node.
+    fn sdk_scans(body: &[u8]) -> Vec<Vec<(u16, u16, u8)>> {
+        let mut rec: Vec<u8> = Vec::with_capacity(5);
+        let mut scans = Vec::new();
+        let mut current: Option<Vec<(u16, u16, u8)>> = None;
+        for &b in body {
+            match rec.len() {
+                0 if (b & 1) == ((b >> 1) & 1) => continue,
+                1 if b & 1 == 0 => {
+                    rec.clear();
+                    continue;
+                }
+                _ => rec.push(b),
+            }
+            if rec.len() == 5 {
+                let node = (
+                    u16::from_le_bytes([rec[1], rec[2]]) >> 1,
+                    u16::from_le_bytes([rec[3], rec[4]]),
+                    rec[0] >> 2,
+                );
+                if rec[0] & 1 == 1 {
+                    scans.extend(current.take());
+                    current = Some(Vec::new());
+                }
+                if let Some(c) = current.as_mut() {
+                    c.push(node);
+                }
+                rec.clear();
+            }
+        }
+        scans
+    }
+
+    /// One node of a hand-made A1 stream: its true angle and what it sends.
+    struct A1Node {
+        true_q6: u16,
+        field_q6: u16,
+        dist_q2: u16,
+        quality: u8,
+        start: bool,
+    }
+
+    /// `revs` revolutions as a real A1 sends them: about 360 nodes a revolution at a rate
+    /// that varies from one to the next, 42% with no return in runs (dark and far stretches;
+    /// revolution 2 has a 130-node stretch, revolutions 4 and 5 start with one), and the angle
+    /// field of those out of sequence by 3 to 40 degrees either way (one in 20 beyond 360
+    /// degrees), their quality mostly 0. The start flag is on each revolution's first node.
+    fn a1_like_stream(seed: u64, revs: usize) -> (Vec<u8>, Vec<A1Node>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut bytes = Descriptor::looping(ans::MEASUREMENT, 5).encode().to_vec();
+        let mut nodes = Vec::new();
+        let mut in_zero_run = false;
+        for r in 0..revs {
+            let n = 360 + rng.random_range(-3i32..=3) as usize;
+            let step = 360.0 * 64.0 / n as f64;
+            let phase = rng.random::<f64>() * step;
+            for i in 0..n {
+                let true_q6 = (phase + i as f64 * step).round() as u16 % (360 * 64);
+                in_zero_run = if in_zero_run {
+                    rng.random::<f64>() < 0.75
+                } else {
+                    rng.random::<f64>() < 0.18
+                };
+                let zero = in_zero_run
+                    || (r == 2 && (100..230).contains(&i))
+                    || (r == 4 && i == 0)
+                    || (r == 5 && i < 3);
+                let node = if zero {
+                    let field = if rng.random_range(0..20) == 0 {
+                        360 * 64 + rng.random_range(0..9000)
+                    } else {
+                        let off = rng.random_range(3.0..40.0) * 64.0;
+                        let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                        (true_q6 as f64 + sign * off).rem_euclid(360.0 * 64.0) as u16
+                    };
+                    let quality = if rng.random_range(0..8) == 0 {
+                        rng.random_range(1..=3)
+                    } else {
+                        0
+                    };
+                    A1Node {
+                        true_q6,
+                        field_q6: field,
+                        dist_q2: 0,
+                        quality,
+                        start: i == 0,
+                    }
+                } else {
+                    A1Node {
+                        true_q6,
+                        field_q6: true_q6,
+                        dist_q2: rng.random_range(500 * 4..6000 * 4),
+                        quality: rng.random_range(10..=15),
+                        start: i == 0,
+                    }
+                };
+                bytes.extend(encode_node(
+                    node.field_q6,
+                    node.dist_q2,
+                    node.quality,
+                    node.start,
+                ));
+                nodes.push(node);
+            }
+        }
+        (bytes, nodes)
+    }
+
+    #[test]
+    fn zero_distance_nodes_at_out_of_sequence_angles_keep_what_the_sdk_keeps() {
+        for seed in [1, 2, 3] {
+            let revs = 8;
+            let (bytes, nodes) = a1_like_stream(seed, revs);
+            let zeros = nodes.iter().filter(|n| n.dist_q2 == 0).count();
+            let share = zeros as f64 / nodes.len() as f64;
+            assert!((0.35..0.55).contains(&share), "{share} with no return");
+            let sdk = sdk_scans(&bytes[DESCRIPTOR_LEN..]);
+            let ours = crate::rplidar::decode_capture(&bytes);
+            assert_eq!(sdk.len(), revs - 1);
+            assert_eq!(ours.scans.len(), sdk.len(), "revolutions");
+            assert_eq!(ours.stats.skipped_bytes, 0, "{:?}", ours.stats);
+            assert_eq!(ours.stats.implausible_records, 0, "{:?}", ours.stats);
+            assert_eq!(ours.stats.resyncs, 0, "{:?}", ours.stats);
+            // The true angles of the nodes the SDK published, in order.
+            let mut truth = nodes.iter().skip_while(|n| !n.start).map(|n| n.true_q6);
+            let mut seen_return = false;
+            for (k, (scan, want)) in ours.scans.iter().zip(&sdk).enumerate() {
+                let got = &scan.samples;
+                assert_eq!(got.len(), want.len(), "seed {seed} revolution {k}");
+                for (j, (s, &(angle, dist, quality))) in got.iter().zip(want).enumerate() {
+                    let true_deg = truth.next().unwrap() as f32 / 64.0;
+                    assert_eq!(s.distance_mm, dist as f32 / 4.0);
+                    assert_eq!(s.quality, quality);
+                    assert_eq!(s.start, j == 0, "revolution {k} sample {j}");
+                    if dist != 0 {
+                        assert_eq!(s.angle_deg, angle as f32 / 64.0);
+                        seen_return = true;
+                    } else {
+                        // Placed by its neighbours: near its true angle, not its field. Those
+                        // before the stream's first return have one neighbour and no step yet
+                        // (they go just before it).
+                        let e = (s.angle_deg - true_deg).rem_euclid(360.0);
+                        let e = e.min(360.0 - e);
+                        let bound = if seen_return { 2.0 } else { 20.0 };
+                        assert!(e < bound, "revolution {k} sample {j}: {e} degrees off");
+                    }
+                    if j > 0 {
+                        assert!(s.angle_deg >= got[j - 1].angle_deg, "ascending");
+                    }
+                }
+                // The ROS form: one ray a node, +inf for each no return.
+                let ros = crate::rplidar::to_laser_scan(got, 1.0, 1e-3, 0.15, 12.0).unwrap();
+                assert_eq!(ros.ranges.len(), got.len());
+                let no_return = got.iter().filter(|s| s.distance_mm == 0.0).count();
+                assert_eq!(
+                    ros.ranges.iter().filter(|r| r.is_infinite()).count(),
+                    no_return
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_bad_node_costs_that_node_alone() {
+        let revs = 4;
+        let (mut bytes, nodes) = a1_like_stream(9, revs);
+        // Three nodes with a range in revolution 1, each after a node with a range: one
+        // with its angle 90 degrees off, one with its check bit cleared, one with a start
+        // flag half way round.
+        let candidates: Vec<usize> = (420..nodes.len())
+            .filter(|&i| nodes[i].dist_q2 != 0 && nodes[i - 1].dist_q2 != 0)
+            .filter(|&i| nodes[i + 1].dist_q2 != 0 && !nodes[i].start)
+            .collect();
+        let bad = [candidates[10], candidates[40], candidates[70]];
+        let at = |i: usize| DESCRIPTOR_LEN + 5 * i;
+        let n = &nodes[bad[0]];
+        let moved = encode_node(
+            (n.true_q6 + 90 * 64) % (360 * 64),
+            n.dist_q2,
+            n.quality,
+            false,
+        );
+        bytes[at(bad[0])..at(bad[0]) + 5].copy_from_slice(&moved);
+        bytes[at(bad[1]) + 1] &= !1;
+        bytes[at(bad[2])] = (bytes[at(bad[2])] & !3) | 1;
+        let ours = crate::rplidar::decode_capture(&bytes);
+        assert_eq!(
+            ours.stats.samples as usize,
+            nodes.len() - 3,
+            "{:?}",
+            ours.stats
+        );
+        assert_eq!(ours.stats.implausible_records, 2, "{:?}", ours.stats);
+        assert_eq!(ours.stats.skipped_bytes, 15, "{:?}", ours.stats);
+        assert_eq!(ours.stats.resyncs, 0, "{:?}", ours.stats);
+        assert_eq!(ours.scans.len(), revs - 1);
+        let starts: usize = ours
+            .scans
+            .iter()
+            .map(|s| s.samples.iter().filter(|x| x.start).count())
+            .sum();
+        assert_eq!(starts, revs - 1, "the fake start is not believed");
     }
 }
