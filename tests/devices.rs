@@ -4,7 +4,9 @@
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, EmulatorHandle, Faults};
+use lidarcam::devices::rplidar_emulator::{
+    self, EmulatorConfig, EmulatorHandle, Faults, NoReturnAngles,
+};
 use lidarcam::devices::{DriverError, Rplidar, RplidarConfig};
 use lidarcam::lidar2d::{LaserScan, LidarModel};
 use lidarcam::rplidar::protocol::{self, Descriptor, ans, cmd, conf};
@@ -41,7 +43,8 @@ fn agreement_with_room(scan: &LaserScan, config: &EmulatorConfig) -> (f64, f64) 
             errors.push((scan.ranges[i] as f64 - hit.distance).abs());
         }
     }
-    assert!(errors.len() > scan.ranges.len() / 2, "too few returns");
+    // The emulator sends 42% of its nodes with no return, as a real A1 does.
+    assert!(errors.len() > scan.ranges.len() * 2 / 5, "too few returns");
     let close = errors.iter().filter(|&&e| e < 0.05).count() as f64 / errors.len() as f64;
     errors.sort_by(f64::total_cmp);
     (close, errors[errors.len() / 2])
@@ -503,5 +506,123 @@ fn a_truncated_capture_yields_what_it_holds() {
             assert_eq!(a.samples, b.samples, "a cut changes nothing before it");
         }
         previous = part.scans.len();
+    }
+}
+
+/// Slamtec's SDK framing, written from reference sections 1.10 and 1.7, not from the decoder:
+/// the loop bytes are cut into 5-byte nodes; byte 0 must have bit 0 != bit 1 (else it is
+/// dropped), byte 1 must have bit 0 set (else the node restarts and that byte is dropped); a
+/// node with S = 1 publishes the scan in progress and starts the next, and nodes before the
+/// first S are dropped. The published scans, as (angle Q6, distance Q2, quality) per node.
+fn sdk_scans(body: &[u8]) -> Vec<Vec<(u16, u16, u8)>> {
+    let mut rec: Vec<u8> = Vec::with_capacity(5);
+    let mut scans = Vec::new();
+    let mut current: Option<Vec<(u16, u16, u8)>> = None;
+    for &b in body {
+        match rec.len() {
+            0 if (b & 1) == ((b >> 1) & 1) => continue,
+            1 if b & 1 == 0 => {
+                rec.clear();
+                continue;
+            }
+            _ => rec.push(b),
+        }
+        if rec.len() == 5 {
+            let node = (
+                u16::from_le_bytes([rec[1], rec[2]]) >> 1,
+                u16::from_le_bytes([rec[3], rec[4]]),
+                rec[0] >> 2,
+            );
+            if rec[0] & 1 == 1 {
+                scans.extend(current.take());
+                current = Some(Vec::new());
+            }
+            if let Some(c) = current.as_mut() {
+                c.push(node);
+            }
+            rec.clear();
+        }
+    }
+    scans
+}
+
+/// The device bytes of `seconds` of a standard scan, read raw from the emulator.
+fn raw_standard_scan(config: &EmulatorConfig, seconds: f64) -> Vec<u8> {
+    let mut port = serialport::new(config.link.to_str().unwrap(), 115_200)
+        .timeout(Duration::from_millis(50))
+        .open()
+        .unwrap();
+    port.write_all(&protocol::encode_request(cmd::SCAN, &[]))
+        .unwrap();
+    let mut bytes = Vec::new();
+    let mut buf = [0u8; 4096];
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        if let Ok(n) = port.read(&mut buf) {
+            bytes.extend_from_slice(&buf[..n]);
+        }
+    }
+    port.write_all(&protocol::encode_request(cmd::STOP, &[]))
+        .unwrap();
+    bytes
+}
+
+#[test]
+fn no_return_nodes_at_out_of_sequence_angles_keep_what_the_sdk_keeps() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let (_emu, config) = emulator("no-return", LidarModel::A1, Faults::default());
+    let bytes = raw_standard_scan(&config, 2.5);
+    assert_eq!(
+        Descriptor::decode(&bytes).unwrap(),
+        Descriptor::looping(ans::MEASUREMENT, 5)
+    );
+    let sdk = sdk_scans(&bytes[7..]);
+    let nodes: Vec<(u16, u16, u8)> = sdk.iter().flatten().copied().collect();
+    // By default, as real A1s: about 42% of the nodes have no return, and the angle fields of
+    // most of those are out of sequence by more than 2 degrees.
+    let zeros: Vec<usize> = (1..nodes.len() - 1).filter(|&i| nodes[i].1 == 0).collect();
+    let share = zeros.len() as f64 / nodes.len() as f64;
+    assert!((0.35..0.5).contains(&share), "{share} with no return");
+    let off = |i: usize| {
+        let d = (nodes[i].0 as f64 - nodes[i - 1].0 as f64) / 64.0;
+        d.rem_euclid(360.0).min((-d).rem_euclid(360.0))
+    };
+    let scattered = zeros.iter().filter(|&&i| off(i) > 2.0).count();
+    assert!(
+        scattered as f64 > 0.5 * zeros.len() as f64,
+        "{scattered} of {} out of sequence",
+        zeros.len()
+    );
+    // lidarcam keeps every node the SDK's framing keeps, in the same revolutions.
+    let ours = lidarcam::rplidar::decode_capture(&bytes);
+    assert!(sdk.len() >= 8, "{} revolutions", sdk.len());
+    assert_eq!(ours.scans.len(), sdk.len(), "revolutions");
+    assert_eq!(ours.stats.skipped_bytes, 0, "{:?}", ours.stats);
+    for (k, (got, want)) in ours.scans.iter().zip(&sdk).enumerate() {
+        assert_eq!(got.samples.len(), want.len(), "revolution {k}");
+        for (s, &(angle, dist, quality)) in got.samples.iter().zip(want) {
+            assert_eq!(s.distance_mm, dist as f32 / 4.0);
+            assert_eq!(s.quality, quality);
+            if dist != 0 {
+                assert_eq!(s.angle_deg, angle as f32 / 64.0);
+            }
+        }
+        assert!(
+            got.samples
+                .windows(2)
+                .all(|w| w[1].angle_deg >= w[0].angle_deg),
+            "revolution {k} ascends"
+        );
+    }
+    // Switched off, the angle fields of nodes with no return are in sequence.
+    let mut exact = EmulatorConfig::new(link_path("no-return-exact"), LidarModel::A1);
+    exact.no_returns.angles = NoReturnAngles::Exact;
+    let _emu = rplidar_emulator::spawn(exact.clone()).unwrap();
+    let bytes = raw_standard_scan(&exact, 0.6);
+    let nodes: Vec<(u16, u16, u8)> = sdk_scans(&bytes[7..]).into_iter().flatten().collect();
+    assert!(nodes.len() > 500);
+    for w in nodes.windows(2) {
+        let step = ((w[1].0 as f64 - w[0].0 as f64) / 64.0).rem_euclid(360.0);
+        assert!(step < 1.5, "{step} degrees from {:?} to {:?}", w[0], w[1]);
     }
 }

@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use serde_json::json;
 
-use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, Faults};
+use lidarcam::devices::rplidar_emulator::{self, EmulatorConfig, Faults, NoReturnAngles};
 use lidarcam::devices::{Rplidar, RplidarConfig};
 use lidarcam::lidar2d::LidarModel;
 use lidarcam::rig::Rig;
@@ -73,6 +73,14 @@ pub enum LidarCommand {
         /// Stop after this many seconds (default: until Ctrl-C).
         #[arg(long)]
         duration: Option<f64>,
+        /// Angle fields of standard nodes with no return: `scattered` (out of sequence by
+        /// several to tens of degrees, as real A1 firmware sends them) or `exact`.
+        #[arg(long, default_value = "scattered", value_parser = ["scattered", "exact"])]
+        no_return_angles: String,
+        /// Share of all nodes with no return (real A1 in a living room: 0.42); the room's own
+        /// no-returns are made up to it, far returns lost first. 0 keeps the room's own.
+        #[arg(long, default_value_t = 0.42)]
+        no_return_share: f64,
         #[command(flatten)]
         faults: FaultArgs,
     },
@@ -305,9 +313,20 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             serial,
             seed,
             duration,
+            no_return_angles,
+            no_return_share,
             faults,
         } => {
+            if !(0.0..1.0).contains(&no_return_share) {
+                bail!("--no-return-share must be in [0, 1), got {no_return_share}");
+            }
             let mut config = EmulatorConfig::new(&link, model);
+            config.no_returns.share = no_return_share;
+            config.no_returns.angles = if no_return_angles == "exact" {
+                NoReturnAngles::Exact
+            } else {
+                NoReturnAngles::Scattered
+            };
             if let (Some(rig), Some(name)) = (rig, lidar) {
                 let rig = Rig::load(&rig)?;
                 let spec = rig

@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 pub use crate::devices::pty::Faults;
@@ -49,6 +49,45 @@ pub struct EmulatorConfig {
     /// On a moving robot: each ray is cast at the time it is sent, from the track's pose of
     /// the base at that time, and `world_from_lidar` is ignored.
     pub mount: Option<Mount>,
+    /// How many nodes come back with no return, and what angles standard nodes give them.
+    pub no_returns: NoReturns,
+}
+
+/// Nodes with no return as a real A1 sends them.
+///
+/// The model: in real A1 captures of a living room 42% of all nodes had distance 0 (rays into
+/// open space, dark and far surfaces), and their angle fields were out of sequence, often by
+/// several to tens of degrees. The simulated room gives fewer (grazing and dark surfaces, range
+/// limits), so each revolution loses more returns until `share` of its nodes have none, far
+/// ones more likely (a ray's chance grows in proportion to its range: weak far returns). In
+/// standard mode the angle field of a node with no return is then displaced: for three in
+/// four by 2 to 40 degrees either way (uniform), for the rest by up to a degree; its quality
+/// is 0, or 1 to 3 for one in eight. Capsules carry no angle per sample, so only the share
+/// applies to them. These draws come from a random stream of their own, so the room's
+/// simulation (and its order of draws) is the same whatever the model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoReturns {
+    /// Share of all nodes with no return the emulator makes up to (0 leaves the room's own).
+    pub share: f64,
+    pub angles: NoReturnAngles,
+}
+
+/// The angle field of a standard node with no return.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoReturnAngles {
+    /// Out of sequence, as real A1 firmware sends them (the default).
+    Scattered,
+    /// The ray's own angle.
+    Exact,
+}
+
+impl Default for NoReturns {
+    fn default() -> Self {
+        NoReturns {
+            share: 0.42,
+            angles: NoReturnAngles::Scattered,
+        }
+    }
 }
 
 /// A LiDAR on a robot whose true path another emulator drives.
@@ -73,6 +112,7 @@ impl EmulatorConfig {
             seed: 1,
             faults: Faults::default(),
             mount: None,
+            no_returns: NoReturns::default(),
         }
     }
 }
@@ -209,6 +249,11 @@ struct Emulator {
     modes: Vec<EmulatedMode>,
     typical: u16,
     rng: ChaCha8Rng,
+    /// Draws of the no-return model (its own stream, see [`NoReturns`]).
+    no_return_rng: ChaCha8Rng,
+    /// The simulated no-return share and mean range (mm) of the last revolution (a mounted
+    /// revolution is measured as it is sent), and the running sums of the current one.
+    weak: WeakReturns,
     requests: RequestDecoder,
     stats: Arc<Mutex<EmulatorStats>>,
     streaming: Streaming,
@@ -239,6 +284,7 @@ impl Emulator {
             serial: config.serial,
         };
         let rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let no_return_rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x6e6f_2d72_6574_7572);
         Emulator {
             config,
             spec,
@@ -246,6 +292,8 @@ impl Emulator {
             modes,
             typical,
             rng,
+            no_return_rng,
+            weak: WeakReturns::default(),
             requests: RequestDecoder::new(),
             stats,
             streaming: Streaming::Idle,
@@ -513,6 +561,18 @@ impl Emulator {
             })
             .collect();
         self.revolution.sort_by_key(|s| s.0);
+        for s in &self.revolution {
+            self.weak.observe(s.1);
+        }
+        self.weak.end_revolution();
+        for s in &mut self.revolution {
+            if self
+                .weak
+                .lost(s.1, self.config.no_returns.share, &mut self.no_return_rng)
+            {
+                *s = (s.0, 0, 0);
+            }
+        }
         self.rev_pos = 0;
         self.with_stats(|s| s.revolutions += 1);
     }
@@ -525,6 +585,7 @@ impl Emulator {
         let n = plan.count;
         // Device order: clockwise, the last ROS ray first.
         self.rev_angles = (0..n).map(|k| plan.angle(n - 1 - k)).collect();
+        self.weak.end_revolution();
         self.revolution = self
             .rev_angles
             .iter()
@@ -553,6 +614,13 @@ impl Emulator {
         let q = (intensity as f64 * self.quality_scale())
             .round()
             .clamp(0.0, 63.0) as u8;
+        self.weak.observe(mm);
+        if self
+            .weak
+            .lost(mm, self.config.no_returns.share, &mut self.no_return_rng)
+        {
+            return (0, 0);
+        }
         (mm, q)
     }
 
@@ -592,7 +660,12 @@ impl Emulator {
         for i in 0..count {
             let (s, first) = self.next_sample(self.emitted + i as u64);
             if per_capsule == 0 {
-                out.extend(encode_node(s.0, s.1 * 4, s.2, first));
+                let (angle, quality) = if s.1 == 0 {
+                    self.no_return_field(s.0)
+                } else {
+                    (s.0, s.2)
+                };
+                out.extend(encode_node(angle, s.1 * 4, quality, first));
                 continue;
             }
             self.capsule_queue.push(s);
@@ -619,6 +692,27 @@ impl Emulator {
         out
     }
 
+    /// The angle field (Q6) and quality a standard node with no return at `angle_q6` carries.
+    fn no_return_field(&mut self, angle_q6: u16) -> (u16, u8) {
+        if self.config.no_returns.angles == NoReturnAngles::Exact {
+            return (angle_q6, 0);
+        }
+        let rng = &mut self.no_return_rng;
+        let magnitude = if rng.random_range(0..4) < 3 {
+            rng.random_range(2.0..40.0)
+        } else {
+            rng.random_range(0.0..1.0)
+        };
+        let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        let field = (angle_q6 as f64 + sign * magnitude * 64.0).rem_euclid(360.0 * 64.0);
+        let quality = if rng.random_range(0..8) == 0 {
+            rng.random_range(1..=3)
+        } else {
+            0
+        };
+        ((field.round() as u32 % (360 * 64)) as u16, quality)
+    }
+
     fn apply_faults(&mut self, bytes: Vec<u8>) -> Vec<u8> {
         let (out, counts) = self.config.faults.corrupt(bytes, &mut self.rng);
         if counts.junk_bytes + counts.dropped_bytes > 0 {
@@ -628,6 +722,53 @@ impl Emulator {
             });
         }
         out
+    }
+}
+
+/// What the room gave the last revolution, to make up the no-return share (see [`NoReturns`]).
+#[derive(Debug, Clone, Default)]
+struct WeakReturns {
+    /// Of the last revolution: share of rays with no return, mean range of the others (mm).
+    last_share: f64,
+    last_mean_mm: f64,
+    /// Of the current one: rays, rays with no return, sum of ranges.
+    rays: u64,
+    zeros: u64,
+    sum_mm: f64,
+}
+
+impl WeakReturns {
+    fn observe(&mut self, mm: u16) {
+        self.rays += 1;
+        if mm == 0 {
+            self.zeros += 1;
+        } else {
+            self.sum_mm += mm as f64;
+        }
+    }
+
+    fn end_revolution(&mut self) {
+        if self.rays > self.zeros {
+            self.last_share = self.zeros as f64 / self.rays as f64;
+            self.last_mean_mm = self.sum_mm / (self.rays - self.zeros) as f64;
+        }
+        (self.rays, self.zeros, self.sum_mm) = (0, 0, 0.0);
+    }
+
+    /// Whether a return at `mm` is lost so that `share` of all rays have none: the share of
+    /// returns to lose, each in proportion to its range (a first revolution, with nothing
+    /// measured yet, loses them evenly).
+    fn lost(&self, mm: u16, share: f64, rng: &mut ChaCha8Rng) -> bool {
+        if mm == 0 || share <= self.last_share {
+            return false;
+        }
+        let lose = (share - self.last_share) / (1.0 - self.last_share);
+        let weight = if self.last_mean_mm > 0.0 {
+            mm as f64 / self.last_mean_mm
+        } else {
+            1.0
+        };
+        rng.random::<f64>() < (lose * weight).min(1.0)
     }
 }
 
