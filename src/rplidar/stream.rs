@@ -470,6 +470,12 @@ impl ResponseDecoder {
         at_end: bool,
     ) -> (usize, bool) {
         while pos + 5 <= self.buf.len() {
+            if self.pending_zeros.is_empty() && !self.just_regained {
+                pos = self.decode_returns(pos, samples);
+                if pos + 5 > self.buf.len() {
+                    break;
+                }
+            }
             let node = frame_node(&self.buf[pos..pos + 5]);
             match node {
                 Some(n) if n.dist_q2 == 0 => {
@@ -514,6 +520,47 @@ impl ResponseDecoder {
             }
         }
         (pos, false)
+    }
+
+    /// The hot path: a run of plausible nodes with a range and nothing waiting, decoded with
+    /// the state in locals. Stops before the first node it cannot take this way.
+    fn decode_returns(&mut self, mut pos: usize, samples: &mut Vec<Sample>) -> usize {
+        let buf = &self.buf;
+        let mut last = self.last_node_q6;
+        let mut gap = self.since_ranged;
+        let mut last_step = None;
+        let before = samples.len();
+        while pos + 5 <= buf.len() {
+            let Some(n) = frame_node(&buf[pos..pos + 5]) else {
+                break;
+            };
+            if n.dist_q2 == 0 || !plausible(&n, last, gap) {
+                break;
+            }
+            if let Some(l) = last
+                && gap == 0
+            {
+                last_step = Some(forward_q6(l, n.angle_q6));
+            }
+            last = Some(n.angle_q6);
+            gap = 0;
+            samples.push(n.sample());
+            pos += 5;
+        }
+        if samples.len() > before {
+            self.last_node_q6 = last;
+            self.since_ranged = 0;
+            self.placed_anchor_deg = None;
+            self.stats.samples += (samples.len() - before) as u64;
+            if let Some(step) = last_step.filter(|&s| s <= MAX_NODE_STEP_Q6) {
+                let step = step as f32;
+                self.node_step_q6 = Some(match self.node_step_q6 {
+                    Some(s) => s + (step - s) / 16.0,
+                    None => step,
+                });
+            }
+        }
+        pos
     }
 
     /// A node with a range that passed the checks: places the zero-distance nodes before it
