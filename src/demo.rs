@@ -71,12 +71,26 @@ pub fn calibrate_and_write(
 ) -> Result<(VBoardReport, WrittenFiles), Box<dyn std::error::Error + Send + Sync>> {
     let (report, poses) =
         calibrate_session(session, rig, rig_path, &VBoardCalibrationConfig::default())?;
+    let files = write_calibration(&report, &poses, rig, rig_path, out_rig, &session.dir)?;
+    Ok((report, files))
+}
+
+/// Writes what a calibration found (from the session or log `source`): the calibrated rig at
+/// `out_rig`, and beside it the camera_info, the static transforms and one overlay per pose.
+pub fn write_calibration(
+    report: &VBoardReport,
+    poses: &[crate::calib::session::LoadedPose],
+    rig: &Rig,
+    rig_path: &Path,
+    out_rig: &Path,
+    source: &Path,
+) -> Result<WrittenFiles, Box<dyn std::error::Error + Send + Sync>> {
     let dir = out_rig.parent().map(Path::to_path_buf).unwrap_or_default();
-    let calibrated = calibrated_rig(rig, &report, &report.camera);
+    let calibrated = calibrated_rig(rig, report, &report.camera);
     ensure_parent(out_rig)?;
     calibrated.save(
         out_rig,
-        &format!("Calibrated by `lidarcam calibrate vboard` from {}.\nbase_from_lidar = base_from_camera (nominal) * camera_from_lidar (calibrated).", session.dir.display()),
+        &format!("Calibrated by `lidarcam calibrate vboard` from {}.\nbase_from_lidar = base_from_camera (nominal) * camera_from_lidar (calibrated).", source.display()),
     )?;
     let cam_spec = rig.camera(&report.camera, rig_path)?;
     let camera_info = match cam_spec.model() {
@@ -91,14 +105,14 @@ pub fn calibrate_and_write(
     let mut tf = String::from(
         "#!/bin/sh\n# One static transform per calibrated LiDAR: camera optical frame -> LiDAR.\n",
     );
-    for line in static_transform_lines(&report, &cam_spec.frame_id()) {
+    for line in static_transform_lines(report, &cam_spec.frame_id()) {
         tf.push_str(&line);
         tf.push_str(" &\n");
     }
     write(&tf_path, &tf)?;
     let mut overlays = Vec::new();
     let results: Vec<_> = report.lidars.iter().map(|l| &l.result).collect();
-    for pose in &poses {
+    for pose in poses {
         let points: Vec<&[nalgebra::Point2<f64>]> = results
             .iter()
             .map(|r| {
@@ -120,15 +134,12 @@ pub fn calibrate_and_write(
         })?;
         overlays.push(p);
     }
-    Ok((
-        report,
-        WrittenFiles {
-            rig: out_rig.into(),
-            camera_info,
-            static_transforms: tf_path,
-            overlays,
-        },
-    ))
+    Ok(WrittenFiles {
+        rig: out_rig.into(),
+        camera_info,
+        static_transforms: tf_path,
+        overlays,
+    })
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {

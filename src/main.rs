@@ -178,7 +178,9 @@ enum SimCommand {
         #[arg(long)]
         json: bool,
     },
-    /// A V-board calibration session: per pose, scans of each LiDAR and one image, plus the truth.
+    /// A V-board calibration session: per pose, scans of each LiDAR and one image, plus the
+    /// truth (--out DIR); or a log of the board carried from pose to pose (--log OUT.mcap).
+    #[command(group = clap::ArgGroup::new("sim_vboard_output").args(["out", "log"]).required(true).multiple(true))]
     Vboard {
         #[arg(long)]
         rig: PathBuf,
@@ -186,8 +188,16 @@ enum SimCommand {
         poses: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// The session directory to write.
         #[arg(long)]
-        out: PathBuf,
+        out: Option<PathBuf>,
+        /// Write an MCAP log instead (or as well): a person carries the board between the same
+        /// poses, it stands still 2-4 s at each (truth on /sim/truth).
+        #[arg(long)]
+        log: Option<PathBuf>,
+        /// Camera frames per second of the log.
+        #[arg(long, default_value_t = 5.0, requires = "log")]
+        fps: f64,
         /// Scans per LiDAR per pose.
         #[arg(long, default_value_t = 30)]
         scans: usize,
@@ -205,6 +215,9 @@ enum SimCommand {
         /// of the same robot with `sim drive --rig`.
         #[arg(long)]
         as_built_rig: Option<PathBuf>,
+        /// With --log: print one JSON object about the log.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -248,15 +261,27 @@ enum CalibrateCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Each 2D LiDAR to the camera with a V-shaped board.
+    /// Each 2D LiDAR to the camera with a V-shaped board, from a session directory or a log.
+    #[command(group = clap::ArgGroup::new("vboard_input").args(["data", "log"]).required(true))]
     Vboard {
         #[arg(long)]
         rig: PathBuf,
-        /// The session directory (see `sim vboard`).
+        /// The session directory (see `sim vboard --out`).
         #[arg(long)]
-        data: PathBuf,
+        data: Option<PathBuf>,
+        /// A log recorded while moving the board (MCAP or ROS 1 bag; see `sim vboard --log`):
+        /// one pose per interval where every LiDAR sees the board still for a second or more.
+        #[arg(long)]
+        log: Option<PathBuf>,
+        /// With --log: also write the poses taken, in the session layout.
+        #[arg(long, requires = "log")]
+        save_session: Option<PathBuf>,
+        /// With --log: scans per LiDAR taken from each still interval (at most).
+        #[arg(long, default_value_t = 30, requires = "log")]
+        scans: usize,
         /// The calibrated rig to write; camera_info, static transforms and overlays go beside it.
-        /// Default: DATA/calibrated-rig.toml.
+        /// Default: DATA/calibrated-rig.toml; with --log, SAVE_SESSION/calibrated-rig.toml, else
+        /// calibrated-rig.toml beside the log.
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long)]
@@ -523,6 +548,9 @@ fn run() -> Result<()> {
                     noise,
                     exact_mounting,
                     as_built_rig,
+                    log,
+                    fps,
+                    json,
                 },
         } => {
             let rig_file = Rig::load(&rig)?;
@@ -534,6 +562,14 @@ fn run() -> Result<()> {
             if poses == 0 {
                 bail!("--poses must be at least 1");
             }
+            if let Some(log) = &log {
+                let mut log_cfg = lidarcam::sim::vboard_log::VBoardLogConfig::new(poses, seed);
+                log_cfg.session = cfg.clone();
+                cli::vboard_log::run_sim(&rig_file, log_cfg, fps, log, json)?;
+            }
+            let Some(out) = out else {
+                return Ok(());
+            };
             let sim = simulate_vboard_session(&rig_file, &cfg).context("simulating the session")?;
             Session::write(&out, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
                 .context("writing the session")?;
@@ -560,10 +596,24 @@ fn run() -> Result<()> {
                 CalibrateCommand::Vboard {
                     rig,
                     data,
+                    log,
+                    save_session,
+                    scans,
                     out,
                     json,
                 },
         } => {
+            let Some(data) = data else {
+                let log = log.expect("clap requires --data or --log");
+                return cli::vboard_log::run_calibrate(
+                    &rig,
+                    &log,
+                    save_session.as_deref(),
+                    out,
+                    scans,
+                    json,
+                );
+            };
             let rig_file = Rig::load(&rig)?;
             let session = Session::open(&data)?;
             let out = out.unwrap_or_else(|| data.join("calibrated-rig.toml"));

@@ -1,5 +1,6 @@
 pub mod checkerboard;
 pub mod extrinsic;
+pub mod from_log;
 pub mod homography;
 pub mod intrinsics;
 pub mod lm;

@@ -14,7 +14,7 @@ use crate::calib::vboard::{
 use crate::camera::PinholeCamera;
 use crate::geometry::{Pose3, PoseRecord};
 use crate::rig::{LidarCalibration, Rig, RigError};
-use crate::session::{Session, SessionError};
+use crate::session::{PoseData, Session, SessionError, VBoardTruth};
 use crate::vboard::image::{ImageDetectorConfig, detect_in_image};
 use crate::vboard::scan::{ScanDetectorConfig, detect_in_scans};
 
@@ -104,22 +104,56 @@ pub fn calibrate_session(
     rig_path: &Path,
     cfg: &VBoardCalibrationConfig,
 ) -> Result<(VBoardReport, Vec<LoadedPose>), SessionCalibrationError> {
+    let poses = PoseSource {
+        camera: &session.manifest.camera,
+        lidars: &session.manifest.lidars,
+        count: session.manifest.poses.len(),
+        load: &mut |i| session.load_pose(i),
+        truth: session.truth.as_ref(),
+    };
+    calibrate_poses(poses, rig, rig_path, cfg)
+}
+
+/// Where a calibration's poses come from: a session on disk, or poses taken from a log.
+pub struct PoseSource<'a> {
+    pub camera: &'a str,
+    pub lidars: &'a [String],
+    pub count: usize,
+    /// Loads the `i`-th pose (`i < count`).
+    pub load: &'a mut dyn FnMut(usize) -> Result<PoseData, SessionError>,
+    pub truth: Option<&'a VBoardTruth>,
+}
+
+/// Calibrates every LiDAR of `poses` against its camera, as [`calibrate_session`] does.
+pub fn calibrate_poses(
+    poses: PoseSource<'_>,
+    rig: &Rig,
+    rig_path: &Path,
+    cfg: &VBoardCalibrationConfig,
+) -> Result<(VBoardReport, Vec<LoadedPose>), SessionCalibrationError> {
+    let PoseSource {
+        camera: camera_name,
+        lidars: lidar_names,
+        count,
+        load,
+        truth: session_truth,
+    } = poses;
     let board = rig
         .vboard
         .as_ref()
         .ok_or(SessionCalibrationError::NoBoard)?;
-    let cam_spec = rig.camera(&session.manifest.camera, rig_path)?;
-    for name in &session.manifest.lidars {
+    let cam_spec = rig.camera(camera_name, rig_path)?;
+    for name in lidar_names {
         rig.lidar(name, rig_path)?;
     }
     let camera: Option<PinholeCamera> = cam_spec.model();
     let mut skipped = Vec::new();
     let mut images = Vec::new();
     let mut scans_by_lidar: Vec<Vec<(usize, crate::vboard::scan::ScanBoardDetection)>> =
-        vec![Vec::new(); session.manifest.lidars.len()];
+        vec![Vec::new(); lidar_names.len()];
     let mut loaded = Vec::new();
-    for i in 0..session.manifest.poses.len() {
-        let pose = session.load_pose(i)?;
+    for i in 0..count {
+        let pose = load(i)?;
         match detect_in_image(
             &pose.image,
             board,
@@ -129,12 +163,12 @@ pub fn calibrate_session(
             Ok(d) => images.push((pose.index, d)),
             Err(e) => skipped.push(SkippedPose {
                 pose: pose.index,
-                sensor: session.manifest.camera.clone(),
+                sensor: camera_name.to_string(),
                 reason: e.to_string(),
             }),
         }
         let mut points = Vec::new();
-        for (l, name) in session.manifest.lidars.iter().enumerate() {
+        for (l, name) in lidar_names.iter().enumerate() {
             let scans = &pose.scans[name];
             match detect_in_scans(scans, board, &ScanDetectorConfig::default()) {
                 Ok(d) => scans_by_lidar[l].push((pose.index, d)),
@@ -162,7 +196,7 @@ pub fn calibrate_session(
 
     let mut lidars = Vec::new();
     let mut failed = Vec::new();
-    for (l, name) in session.manifest.lidars.iter().enumerate() {
+    for (l, name) in lidar_names.iter().enumerate() {
         let observations: Vec<PoseObservation> = scans_by_lidar[l]
             .iter()
             .filter_map(|(pose, scan)| {
@@ -185,7 +219,7 @@ pub fn calibrate_session(
                 continue;
             }
         };
-        let truth = session.truth.as_ref().and_then(|t| {
+        let truth = session_truth.and_then(|t| {
             let lt = t.lidars.iter().find(|x| &x.name == name)?;
             let camera_from_lidar = lt.camera_from_lidar.to_pose().ok()?;
             let true_cam = PinholeCamera::new(cam_spec.width, cam_spec.height, t.intrinsics);
@@ -218,11 +252,16 @@ pub fn calibrate_session(
                 .join("\n"),
         });
     }
-    let proportion_factor =
-        proportion_factors(rig, rig_path, &lidars, session, cam_spec.base_from_camera())?;
+    let proportion_factor = proportion_factors(
+        rig,
+        rig_path,
+        &lidars,
+        session_truth,
+        cam_spec.base_from_camera(),
+    )?;
     let report = VBoardReport {
-        camera: session.manifest.camera.clone(),
-        poses_total: session.manifest.poses.len(),
+        camera: camera_name.to_string(),
+        poses_total: count,
         lidars,
         skipped,
         proportion_factor,
@@ -248,7 +287,7 @@ fn proportion_factors(
     rig: &Rig,
     rig_path: &Path,
     lidars: &[LidarReport],
-    session: &Session,
+    truth: Option<&VBoardTruth>,
     base_from_camera: Pose3,
 ) -> Result<Vec<ProportionFactor>, SessionCalibrationError> {
     let mut by_height: Vec<(&LidarReport, f64, Pose3)> = Vec::new();
@@ -261,7 +300,6 @@ fn proportion_factors(
         ));
     }
     by_height.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let truth = session.truth.as_ref();
     let mut out = Vec::new();
     for pair in by_height.windows(2) {
         let ((lo, h_lo, base_from_lo), (up, h_up, base_from_up)) = (&pair[0], &pair[1]);

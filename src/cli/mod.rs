@@ -7,3 +7,4 @@ pub mod lidar;
 pub mod log;
 pub mod map;
 pub mod run;
+pub mod vboard_log;

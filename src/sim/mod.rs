@@ -9,6 +9,7 @@
 //!   so edges have true sub-pixel positions), lens distortion, exposure and noise;
 //! - [`lidar`]: RPLiDAR scans (angular step, rate, range noise, dropouts, jitter);
 //! - [`vboard`]: whole V-board calibration sessions with their truth;
+//! - [`vboard_log`]: a V-board carried from pose to pose, as an MCAP log with its truth;
 //! - [`drive`]: a drive past known objects, written as an MCAP log with its truth;
 //! - [`contours`]: views with exact contour labels and instance masks, for the contour detector;
 //! - [`live`]: the robot track that live emulators of one world share.
@@ -22,6 +23,7 @@ pub mod lidar3d;
 pub mod live;
 pub mod scene;
 pub mod vboard;
+pub mod vboard_log;
 
 pub use scene::{Material, Scene};
 pub use vboard::{NoiseLevel, SimulatedSession, VBoardSessionConfig, simulate_vboard_session};

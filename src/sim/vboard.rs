@@ -40,6 +40,16 @@ pub enum NoiseLevel {
     Datasheet,
 }
 
+impl NoiseLevel {
+    /// The range noise of `spec` at this level.
+    pub fn of(self, spec: &crate::lidar2d::ModelSpec) -> crate::lidar2d::RangeNoise {
+        match self {
+            NoiseLevel::Typical => spec.typical_noise,
+            NoiseLevel::Datasheet => spec.datasheet_noise,
+        }
+    }
+}
+
 /// Options of a simulated session.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VBoardSessionConfig {
@@ -141,11 +151,28 @@ fn board_visible(
     })
 }
 
-/// Simulates a session for `rig` (its first camera, all its LiDARs, its V-board).
-pub fn simulate_vboard_session(
+/// The robot as built, the board as built and where it stands in each pose: what a session
+/// and a log of the same seed share (see [`crate::sim::vboard_log`]).
+#[derive(Debug, Clone)]
+pub struct VBoardPlan {
+    pub camera: String,
+    pub cam: PinholeCamera,
+    pub base_from_camera: Pose3,
+    /// Name, model, true `base_from_lidar` of each LiDAR.
+    pub lidars: Vec<(String, LidarModel, Pose3)>,
+    pub board: VBoard,
+    /// `base_from_board` of each pose.
+    pub board_poses: Vec<Pose3>,
+    pub truth: VBoardTruth,
+}
+
+/// Builds the robot and places the board for `config.seed`; returns the plan and the random
+/// stream, to go on with (the session renders from it, so its bytes do not depend on how the
+/// plan is split out).
+pub fn plan_vboard_session(
     rig: &Rig,
     config: &VBoardSessionConfig,
-) -> Result<SimulatedSession, SimError> {
+) -> Result<(VBoardPlan, ChaCha8Rng), SimError> {
     let cam_spec = rig.cameras.first().ok_or(SimError::NoCamera)?;
     let cam = cam_spec
         .model()
@@ -218,26 +245,73 @@ pub fn simulate_vboard_session(
         board_poses.push(placed.ok_or(SimError::CannotPlace { pose: i })?);
     }
 
+    let truth = VBoardTruth {
+        seed: config.seed,
+        camera: cam_spec.name.clone(),
+        intrinsics: cam.intrinsics,
+        base_from_camera: PoseRecord::from(&base_from_camera),
+        board: board.clone(),
+        lidars: lidars
+            .iter()
+            .map(|(name, model, base_from_lidar)| LidarTruth {
+                name: name.clone(),
+                model: *model,
+                base_from_lidar: PoseRecord::from(base_from_lidar),
+                camera_from_lidar: PoseRecord::from(&(camera_from_base * base_from_lidar)),
+            })
+            .collect(),
+        poses: board_poses
+            .iter()
+            .enumerate()
+            .map(|(index, p)| BoardPoseTruth {
+                index,
+                base_from_board: PoseRecord::from(p),
+            })
+            .collect(),
+    };
+    Ok((
+        VBoardPlan {
+            camera: cam_spec.name.clone(),
+            cam,
+            base_from_camera,
+            lidars,
+            board,
+            board_poses,
+            truth,
+        },
+        rng,
+    ))
+}
+
+/// Simulates a session for `rig` (its first camera, all its LiDARs, its V-board).
+pub fn simulate_vboard_session(
+    rig: &Rig,
+    config: &VBoardSessionConfig,
+) -> Result<SimulatedSession, SimError> {
+    let (plan, mut rng) = plan_vboard_session(rig, config)?;
     let render_options = RenderOptions {
         noise_sigma: config.image_noise_sigma,
         ..RenderOptions::default()
     };
-    let mut poses = Vec::with_capacity(n);
-    for (index, base_from_board) in board_poses.iter().enumerate() {
+    let mut poses = Vec::with_capacity(plan.board_poses.len());
+    for (index, base_from_board) in plan.board_poses.iter().enumerate() {
         let mut scene = Scene::room();
-        scene.add_vboard(&board, base_from_board);
+        scene.add_vboard(&plan.board, base_from_board);
         let options = RenderOptions {
             gain: rng.random_range(0.85..=1.1),
             ..render_options
         };
-        let image = render(&scene, &cam, &base_from_camera, &options, &mut rng);
+        let image = render(
+            &scene,
+            &plan.cam,
+            &plan.base_from_camera,
+            &options,
+            &mut rng,
+        );
         let mut scans = BTreeMap::new();
-        for (name, model, base_from_lidar) in &lidars {
+        for (name, model, base_from_lidar) in &plan.lidars {
             let spec = model.spec();
-            let noise = match config.lidar_noise {
-                NoiseLevel::Typical => spec.typical_noise,
-                NoiseLevel::Datasheet => spec.datasheet_noise,
-            };
+            let noise = config.lidar_noise.of(&spec);
             let list = (0..config.scans_per_pose)
                 .map(|k| {
                     simulate_scan(
@@ -258,36 +332,11 @@ pub fn simulate_vboard_session(
             scans,
         });
     }
-
-    let truth = VBoardTruth {
-        seed: config.seed,
-        camera: cam_spec.name.clone(),
-        intrinsics: cam.intrinsics,
-        base_from_camera: PoseRecord::from(&base_from_camera),
-        board,
-        lidars: lidars
-            .iter()
-            .map(|(name, model, base_from_lidar)| LidarTruth {
-                name: name.clone(),
-                model: *model,
-                base_from_lidar: PoseRecord::from(base_from_lidar),
-                camera_from_lidar: PoseRecord::from(&(camera_from_base * base_from_lidar)),
-            })
-            .collect(),
-        poses: board_poses
-            .iter()
-            .enumerate()
-            .map(|(index, p)| BoardPoseTruth {
-                index,
-                base_from_board: PoseRecord::from(p),
-            })
-            .collect(),
-    };
     Ok(SimulatedSession {
-        camera: cam_spec.name.clone(),
-        lidars: lidars.into_iter().map(|l| l.0).collect(),
+        camera: plan.camera,
+        lidars: plan.lidars.into_iter().map(|l| l.0).collect(),
         poses,
-        truth,
+        truth: plan.truth,
     })
 }
 
