@@ -13,3 +13,4 @@ mod kobuki;
 mod live;
 mod logs;
 mod map;
+mod vboard_log;

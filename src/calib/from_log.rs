@@ -484,8 +484,33 @@ pub fn poses_from_log(
         }
         spans = next;
     }
-    spans.retain(|(a, b)| b - a >= cfg.min_still_s);
     spans.sort_by(|x, y| x.0.total_cmp(&y.0));
+    // A stand that one LiDAR's missed scans cut in two is one pose: merge neighbours a short
+    // gap apart where every LiDAR sees the same V on both sides.
+    let median_in = |l: usize, (a, b): (f64, f64)| {
+        let members: Vec<usize> = (0..tracks[l].len())
+            .filter(|&i| {
+                tracks[l][i].v.is_some() && tracks[l][i].span.0 >= a && tracks[l][i].span.1 <= b
+            })
+            .collect();
+        (!members.is_empty()).then(|| median_v(&tracks[l], &members))
+    };
+    let mut merged: Vec<(f64, f64)> = Vec::new();
+    for span in spans {
+        if let Some(last) = merged.last_mut()
+            && span.0 - last.1 <= cfg.max_gap_s
+            && (0..lidars.len()).all(|l| match (median_in(l, *last), median_in(l, span)) {
+                (Some(x), Some(y)) => close(&x, &y, cfg.apex_tolerance_m, cfg),
+                _ => false,
+            })
+        {
+            last.1 = last.1.max(span.1);
+            continue;
+        }
+        merged.push(span);
+    }
+    let mut spans = merged;
+    spans.retain(|(a, b)| b - a >= cfg.min_still_s);
     let with_board: Vec<(String, usize)> = lidars
         .iter()
         .zip(&tracks)
