@@ -111,8 +111,13 @@ fn calibrate_vboard_from_a_simulated_log() {
             let first = s["first_stamp_s"].as_f64().unwrap();
             let last = s["last_stamp_s"].as_f64().unwrap();
             assert!(
-                s["taken"].as_u64().unwrap() >= 5 && first >= still.start_s && last <= still.end_s,
-                "interval {k}: scans {s} not all from the still period"
+                // 0.2 s into a minimum-jerk carry the board has moved by a few millimetres.
+                s["taken"].as_u64().unwrap() >= 5
+                    && first >= still.start_s - 0.2
+                    && last <= still.end_s + 0.2,
+                "interval {k}: scans {s} not all from the still period {:.3}-{:.3}",
+                still.start_s,
+                still.end_s
             );
         }
     }
