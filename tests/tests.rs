@@ -16,3 +16,4 @@ mod live;
 mod logs;
 mod map;
 mod rig;
+mod vboard_log;

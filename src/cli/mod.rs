@@ -8,3 +8,4 @@ pub mod log;
 pub mod map;
 pub mod rig;
 pub mod run;
+pub mod vboard_log;
