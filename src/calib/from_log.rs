@@ -130,14 +130,10 @@ pub fn scan_topic(rig: &Rig, lidar: &str) -> String {
 /// The image topics of a rig camera, compressed first: from the rig's `topic`, or
 /// `/<camera>/image_raw/compressed` and `/<camera>/image_raw`.
 pub fn image_topics(rig: &Rig, camera: &str) -> [String; 2] {
-    let topics = rig
-        .cameras
-        .iter()
-        .find(|c| c.name == camera)
-        .map_or_else(
-            || crate::rig::CameraTopics::from_topic(&format!("/{camera}/image_raw")),
-            |c| c.topics(),
-        );
+    let topics = rig.cameras.iter().find(|c| c.name == camera).map_or_else(
+        || crate::rig::CameraTopics::from_topic(&format!("/{camera}/image_raw")),
+        |c| c.topics(),
+    );
     [topics.compressed, topics.raw]
 }
 
@@ -336,29 +332,13 @@ fn decode_image(m: &LogMessage, topics: &[String; 2]) -> Option<Result<(f64, Ima
     if m.topic == topics[0] {
         Some(
             decode::<CompressedImageMsg>(m)
-                .map(|c| {
-                    (
-                        c.header.stamp.to_secs_f64(),
-                        ImagePayload::Compressed(c.data),
-                    )
-                })
+                .map(|c| (c.header.stamp.to_secs_f64(), ImagePayload::Compressed(c)))
                 .map_err(|_| ()),
         )
     } else if m.topic == topics[1] {
         Some(
             decode::<ImageMsg>(m)
-                .map(|i| {
-                    (
-                        i.header.stamp.to_secs_f64(),
-                        ImagePayload::Raw {
-                            width: i.width,
-                            height: i.height,
-                            encoding: i.encoding,
-                            step: i.step,
-                            data: i.data,
-                        },
-                    )
-                })
+                .map(|i| (i.header.stamp.to_secs_f64(), ImagePayload::Raw(i)))
                 .map_err(|_| ()),
         )
     } else {
