@@ -435,10 +435,7 @@ fn rig_draft_says_what_a_log_lacks_and_keeps_an_existing_file() {
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"not a log").unwrap();
     let (ok, _, err) = lidarcam(&["rig", "draft", "--log", s(&junk), "--out", s(&out)]);
-    assert!(
-        !ok && err.contains("not an MCAP file or ROS 1 bag"),
-        "{err}"
-    );
+    assert!(!ok && err.contains("not an MCAP file, ROS 1 bag"), "{err}");
     // An existing rig file is not replaced without --force.
     std::fs::write(&out, "# mine\n").unwrap();
     let (ok, _, err) = lidarcam(&["rig", "draft", "--log", s(&drive().0), "--out", s(&out)]);

@@ -1,9 +1,11 @@
-//! Between the stack's types and ROS messages: scans, poses, the rig's static transforms.
+//! Between the stack's types and ROS messages: scans, poses, camera frames, the rig's static
+//! transforms.
 
 use crate::geometry::Pose3;
 use crate::lidar2d::LaserScan;
 use crate::log::msgs::{
-    Header, LaserScanMsg, OdometryMsg, PoseMsg, TfMessage, Time, TransformMsg, TransformStampedMsg,
+    CompressedImageMsg, Header, LaserScanMsg, OdometryMsg, PoseMsg, TfMessage, Time, TransformMsg,
+    TransformStampedMsg,
 };
 use crate::rig::Rig;
 
@@ -13,6 +15,24 @@ pub const BASE_FRAME: &str = "base_link";
 /// Seconds since the Unix epoch to nanoseconds (MCAP log time); negative times clamp to 0.
 pub fn nanos(seconds: f64) -> u64 {
     (seconds.max(0.0) * 1e9).round() as u64
+}
+
+/// A camera frame as a PNG `CompressedImage` stamped at `stamp_s` (seconds since the epoch).
+pub fn png_frame_msg(
+    image: &image::RgbImage,
+    stamp_s: f64,
+    frame_id: &str,
+) -> Result<CompressedImageMsg, image::ImageError> {
+    let mut png = Vec::new();
+    image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    Ok(CompressedImageMsg {
+        header: Header {
+            stamp: Time::from_secs_f64(stamp_s),
+            frame_id: frame_id.to_string(),
+        },
+        format: "png".into(),
+        data: png,
+    })
 }
 
 pub fn scan_to_msg(scan: &LaserScan, frame_id: &str) -> LaserScanMsg {

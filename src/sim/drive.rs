@@ -24,10 +24,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose3;
 use crate::log::convert::{
-    BASE_FRAME, nanos, odometry_msg, rig_static_transforms, scan_to_msg, transform_of,
+    BASE_FRAME, nanos, odometry_msg, png_frame_msg, rig_static_transforms, scan_to_msg,
+    transform_of,
 };
 use crate::log::mcap_log::{LogError, LogWriter};
-use crate::log::msgs::{CompressedImageMsg, Header, TfMessage, Time, TransformStampedMsg};
+use crate::log::msgs::{Header, TfMessage, Time, TransformStampedMsg};
 use crate::rig::Rig;
 use crate::sim::camera::{RenderOptions, render};
 use crate::sim::lidar::{Spin, simulate_revolution};
@@ -404,21 +405,10 @@ pub fn simulate_drive(
             next_frame += 1.0 / config.camera_fps;
             let world_from_camera = trajectory.world_from_base(t) * base_from_camera;
             let image = render(&scene, model, &world_from_camera, &render_options, &mut rng);
-            let mut png = Vec::new();
-            image
-                .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                .map_err(|e| LogError::Io {
-                    path: out.to_path_buf(),
-                    source: std::io::Error::other(e),
-                })?;
-            let msg = CompressedImageMsg {
-                header: Header {
-                    stamp: Time::from_secs_f64(t0 + t),
-                    frame_id: frame_id.clone(),
-                },
-                format: "png".into(),
-                data: png,
-            };
+            let msg = png_frame_msg(&image, t0 + t, &frame_id).map_err(|e| LogError::Io {
+                path: out.to_path_buf(),
+                source: std::io::Error::other(e),
+            })?;
             log.write(topic, nanos(t0 + t), &msg)?;
             images += 1;
         }

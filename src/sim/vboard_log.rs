@@ -25,9 +25,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose3;
 use crate::lidar2d::LaserScan;
-use crate::log::convert::{nanos, rig_static_transforms, scan_to_msg};
+use crate::log::convert::{nanos, png_frame_msg, rig_static_transforms, scan_to_msg};
 use crate::log::mcap_log::{LogError, LogWriter};
-use crate::log::msgs::{CompressedImageMsg, Header, Time};
 use crate::rig::Rig;
 use crate::session::VBoardTruth;
 use crate::sim::Scene;
@@ -466,21 +465,10 @@ pub fn simulate_vboard_log(
                 add_noise(&sum, sigma, &mut rng, w, h)
             }
         };
-        let mut png = Vec::new();
-        image
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-            .map_err(|e| LogError::Io {
-                path: out.to_path_buf(),
-                source: std::io::Error::other(e),
-            })?;
-        let msg = CompressedImageMsg {
-            header: Header {
-                stamp: Time::from_secs_f64(t0 + t),
-                frame_id: frame_id.clone(),
-            },
-            format: "png".into(),
-            data: png,
-        };
+        let msg = png_frame_msg(&image, t0 + t, &frame_id).map_err(|e| LogError::Io {
+            path: out.to_path_buf(),
+            source: std::io::Error::other(e),
+        })?;
         log.write(&topic, nanos(t0 + t), &msg)?;
         images += 1;
         frame += 1;
