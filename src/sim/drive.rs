@@ -405,7 +405,7 @@ pub fn simulate_drive(
             next_frame += 1.0 / config.camera_fps;
             let world_from_camera = trajectory.world_from_base(t) * base_from_camera;
             let image = render(&scene, model, &world_from_camera, &render_options, &mut rng);
-            let msg = png_frame_msg(&image, t0 + t, &frame_id).map_err(|e| LogError::Io {
+            let msg = png_frame_msg(&image, t0 + t, frame_id).map_err(|e| LogError::Io {
                 path: out.to_path_buf(),
                 source: std::io::Error::other(e),
             })?;
