@@ -4,13 +4,18 @@
 //! goes through here, so a format works everywhere or nowhere.
 //!
 //! JPEG and PNG are decoded by the `image` crate (its `jpeg` feature is zune-jpeg, pure Rust);
-//! the raw encodings are pixel shuffles too small for a crate, written here with the
+//! a grey consumer (the checkerboard of `calibrate intrinsics`) asks [`decode_bytes_grey`],
+//! which has zune-jpeg keep only a JPEG's luma: no chroma IDCT, upsampling or colour
+//! conversion (README "JPEG decoding" has what that saves). The raw encodings are pixel shuffles too small for a crate, written here with the
 //! conversions `cv_bridge` applies to them, so a log looks the same here as in ROS tools.
 
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
-use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
+use image::{DynamicImage, GrayImage, ImageFormat, ImageReader, RgbImage};
+use zune_core::bytestream::ZCursor;
+use zune_core::colorspace::ColorSpace;
+use zune_core::options::DecoderOptions;
 
 use crate::log::msgs::{CompressedImageMsg, ImageMsg};
 
@@ -157,6 +162,84 @@ pub fn read_image_file(path: &Path) -> Result<DynamicImage, ImageFileError> {
             path: path.to_path_buf(),
             error,
         })
+}
+
+/// Decodes JPEG or PNG bytes, told by their content, to grey: ITU-R BT.601 luma
+/// (0.299 R + 0.587 G + 0.114 B), what a JPEG stores as its Y channel and what OpenCV's
+/// `IMREAD_GRAYSCALE` and `COLOR_RGB2GRAY` give.
+///
+/// A colour JPEG is decoded to its Y channel alone, which skips most of the work of a colour
+/// decode; PNG (and the rare CMYK JPEG) is decoded in colour and converted.
+pub fn decode_bytes_grey(data: &[u8]) -> Result<GrayImage, ImageDecodeError> {
+    let codec = codec_of(data, "the data")?;
+    decode_codec_grey(codec, data)
+}
+
+/// Reads and decodes an image file to grey, as [`decode_bytes_grey`].
+pub fn read_grey_image_file(path: &Path) -> Result<GrayImage, ImageFileError> {
+    let data = std::fs::read(path).map_err(|error| ImageFileError::Read {
+        path: path.to_path_buf(),
+        error,
+    })?;
+    codec_of(&data, "the file")
+        .and_then(|c| decode_codec_grey(c, &data))
+        .map_err(|error| ImageFileError::Decode {
+            path: path.to_path_buf(),
+            error,
+        })
+}
+
+fn decode_codec_grey(codec: Codec, data: &[u8]) -> Result<GrayImage, ImageDecodeError> {
+    if codec == Codec::Jpeg
+        && let Some(grey) = decode_jpeg_luma(data)?
+    {
+        return Ok(grey);
+    }
+    Ok(match decode_codec(codec, data)? {
+        DynamicImage::ImageLuma8(grey) => grey,
+        other => bt601_grey(&other.into_rgb8()),
+    })
+}
+
+/// A JPEG's luma straight from zune-jpeg, with the options the image crate decodes with
+/// (lenient on slightly broken files, no size limit). `None` where the file's colour space
+/// has no luma channel to keep (CMYK, YCCK): the caller converts a colour decode instead.
+fn decode_jpeg_luma(data: &[u8]) -> Result<Option<GrayImage>, ImageDecodeError> {
+    let options = DecoderOptions::default()
+        .set_strict_mode(false)
+        .set_max_width(usize::MAX)
+        .set_max_height(usize::MAX)
+        .jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(data), options);
+    let corrupt = |e: zune_jpeg::errors::DecodeErrors| ImageDecodeError::Corrupt {
+        format: "JPEG",
+        message: e.to_string().trim_end().to_string(),
+    };
+    decoder.decode_headers().map_err(corrupt)?;
+    if !matches!(
+        decoder.input_colorspace(),
+        Some(ColorSpace::YCbCr | ColorSpace::Luma)
+    ) {
+        return Ok(None);
+    }
+    let pixels = decoder.decode().map_err(corrupt)?;
+    let (w, h) = decoder.dimensions().expect("the headers were decoded");
+    let n = pixels.len();
+    GrayImage::from_raw(w as u32, h as u32, pixels)
+        .map(Some)
+        .ok_or_else(|| ImageDecodeError::Corrupt {
+            format: "JPEG",
+            message: format!("the decoder gave {n} luma bytes for a {w}x{h} image"),
+        })
+}
+
+/// BT.601 luma of RGB pixels, rounded (the weights in thousandths, as OpenCV's `RGB2GRAY`).
+fn bt601_grey(rgb: &RgbImage) -> GrayImage {
+    GrayImage::from_fn(rgb.width(), rgb.height(), |x, y| {
+        let [r, g, b] = rgb.get_pixel(x, y).0;
+        let y = (299 * r as u32 + 587 * g as u32 + 114 * b as u32 + 500) / 1000;
+        image::Luma([y as u8])
+    })
 }
 
 /// The codec a `CompressedImage` format names: `jpeg`, `png` (usb_cam, v4l2_camera), or
@@ -707,6 +790,138 @@ mod tests {
             assert!(mean < 1.5 && max <= 12, "{name}: mean {mean}, max {max}");
             assert_eq!(decode_compressed("jpeg", &bytes).unwrap(), out);
         }
+    }
+
+    /// BT.601 luma of RGB in floating point: the independent calculation the grey path is
+    /// checked against.
+    fn luma_601(rgb: &RgbImage) -> Vec<f64> {
+        rgb.pixels()
+            .map(|p| 0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64)
+            .collect()
+    }
+
+    /// Mean and largest absolute difference of grey pixels from reference values.
+    fn grey_diff(grey: &GrayImage, reference: &[f64]) -> (f64, f64) {
+        assert_eq!(grey.len(), reference.len());
+        let d: Vec<f64> = grey
+            .iter()
+            .zip(reference)
+            .map(|(&g, &r)| (g as f64 - r).abs())
+            .collect();
+        let max = d.iter().copied().fold(0.0, f64::max);
+        (d.iter().sum::<f64>() / d.len() as f64, max)
+    }
+
+    /// A picture with edges and texture in every 16x16 block, so that the chroma planes
+    /// (4:2:0) and the high frequencies are exercised, not only smooth ramps.
+    fn textured(w: u32, h: u32) -> RgbImage {
+        RgbImage::from_fn(w, h, |x, y| {
+            let check = if (x / 7 + y / 5) % 2 == 0 { 60 } else { 0 };
+            Rgb([
+                (x * 190 / w + check) as u8,
+                ((x * y) % 97 + y * 120 / h) as u8,
+                (255 - (x + 2 * y) * 150 / (w + 2 * h) - check) as u8,
+            ])
+        })
+    }
+
+    #[test]
+    fn grey_decode_of_a_jpeg_is_the_luma_of_its_colour_decode() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+        let mut files: Vec<(String, Vec<u8>)> =
+            ["gradient-baseline.jpg", "gradient-progressive.jpg"]
+                .iter()
+                .map(|n| (n.to_string(), std::fs::read(dir.join(n)).unwrap()))
+                .collect();
+        let tex = DynamicImage::ImageRgb8(textured(200, 120));
+        files.push(("textured q90".into(), jpeg_of(&tex, 90)));
+        files.push(("textured q50".into(), jpeg_of(&tex, 50)));
+        for (name, bytes) in &files {
+            let colour = decode_bytes(bytes).unwrap().into_rgb8();
+            let grey = decode_bytes_grey(bytes).unwrap();
+            assert_eq!(grey.dimensions(), colour.dimensions(), "{name}");
+            // Y is exactly the BT.601 luma of the colour decode's unrounded RGB whatever the
+            // chroma (upsampled or not), so where no channel was clamped to 0 or 255 the two
+            // agree within the rounding of the channels to 8 bits (half a level).
+            let reference = luma_601(&colour);
+            let unclamped: Vec<bool> = colour
+                .pixels()
+                .map(|p| p.0.iter().all(|&c| c != 0 && c != 255))
+                .collect();
+            let worst = grey
+                .iter()
+                .zip(&reference)
+                .zip(&unclamped)
+                .filter(|(_, keep)| **keep)
+                .map(|((&g, &r), _)| (g as f64 - r).abs())
+                .fold(0.0, f64::max);
+            let kept = unclamped.iter().filter(|k| **k).count() as f64 / unclamped.len() as f64;
+            assert!(kept > 0.9, "{name}: only {kept} of the pixels unclamped");
+            assert!(
+                worst <= 1.0,
+                "{name}: unclamped pixels differ by up to {worst}"
+            );
+            // Where ringing at the texture's edges overshot a channel, clamping moves the
+            // colour decode's luma by up to ~16 levels; the mean stays small.
+            let (mean, _) = grey_diff(&grey, &reference);
+            assert!(mean < 0.5, "{name}: mean {mean}");
+        }
+    }
+
+    #[test]
+    fn grey_decode_of_a_grey_jpeg_and_of_a_png() {
+        // A mono camera's JPEG: its one channel, as the colour decode repeats it.
+        let img = textured(90, 70);
+        let grey_src = DynamicImage::ImageRgb8(img.clone()).to_luma8();
+        let mono = jpeg_of(&DynamicImage::ImageLuma8(grey_src.clone()), 92);
+        let colour = decode_bytes(&mono).unwrap().into_rgb8();
+        let grey = decode_bytes_grey(&mono).unwrap();
+        assert!(
+            colour
+                .pixels()
+                .zip(grey.pixels())
+                .all(|(c, g)| c[0] == g[0] && c[1] == g[0] && c[2] == g[0])
+        );
+        // PNG is lossless: its grey is BT.601 of the exact pixels, rounded.
+        let grey = decode_bytes_grey(&png_of(&img)).unwrap();
+        let (_, max) = grey_diff(&grey, &luma_601(&img));
+        assert!(max <= 0.5 + 1e-9, "PNG grey max {max}");
+        // A grey PNG is kept as it is.
+        let mut png = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut png)
+            .write_image(
+                grey_src.as_raw(),
+                grey_src.width(),
+                grey_src.height(),
+                image::ExtendedColorType::L8,
+            )
+            .unwrap();
+        assert_eq!(decode_bytes_grey(&png).unwrap(), grey_src);
+    }
+
+    #[test]
+    fn grey_decode_errors_name_their_reason_and_file() {
+        let jpeg = jpeg_of(&DynamicImage::ImageRgb8(gradient()), 90);
+        // Cut inside its headers (a cut in the entropy-coded data decodes leniently, the rest
+        // grey, on both paths).
+        let e = decode_bytes_grey(&jpeg[..40]).unwrap_err();
+        assert_eq!(e.reason(), "corrupt_jpeg", "{e}");
+        let e = decode_bytes_grey(b"GIF89a....").unwrap_err();
+        assert_eq!(e.reason(), "not_an_image");
+        let dir = std::env::temp_dir().join(format!("lidarcam-grey-decode-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cut = dir.join("cut.jpg");
+        std::fs::write(&cut, &jpeg[..40]).unwrap();
+        let e = read_grey_image_file(&cut).unwrap_err().to_string();
+        assert!(e.contains("cut.jpg") && e.contains("corrupt JPEG"), "{e}");
+        let e = read_grey_image_file(&dir.join("missing.jpg"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("missing.jpg") && e.contains("cannot read"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -80,6 +80,13 @@ fn load_gray(path: &std::path::Path) -> Result<(image::RgbImage, GrayF32)> {
     Ok((img.to_rgb8(), gray))
 }
 
+/// Grey only, for a command that needs no colour: a JPEG is decoded to its luma alone, which
+/// costs about two thirds of a colour decode (README "JPEG decoding").
+fn load_gray_only(path: &std::path::Path) -> Result<GrayF32> {
+    let grey = lidarcam::image_decode::read_grey_image_file(path)?;
+    Ok(gray_f32(&image::DynamicImage::ImageLuma8(grey)))
+}
+
 /// Parses `COLSxROWS` (inner corners).
 pub fn parse_board(s: &str) -> Result<(usize, usize), String> {
     let (c, r) = s
@@ -118,15 +125,15 @@ pub fn run_calibrate_intrinsics(
     let mut used = Vec::new();
     let mut skipped = Vec::new();
     for path in &images {
-        let (rgb, gray) = load_gray(path)?;
+        let gray = load_gray_only(path)?;
         match size {
-            None => size = Some((rgb.width(), rgb.height())),
-            Some(s) if s != (rgb.width(), rgb.height()) => {
+            None => size = Some(gray.dimensions()),
+            Some(s) if s != gray.dimensions() => {
                 return Err(anyhow!(
                     "{} is {}x{}, the first image was {}x{}: one camera, one size",
                     path.display(),
-                    rgb.width(),
-                    rgb.height(),
+                    gray.width(),
+                    gray.height(),
                     s.0,
                     s.1
                 ));
