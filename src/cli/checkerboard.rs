@@ -80,8 +80,8 @@ fn load_gray(path: &std::path::Path) -> Result<(image::RgbImage, GrayF32)> {
     Ok((img.to_rgb8(), gray))
 }
 
-/// Grey only, for a command that needs no colour: a JPEG is decoded to its luma alone, which
-/// costs about two thirds of a colour decode (README "JPEG decoding").
+/// Grey only, for a command that needs no colour: a JPEG is decoded to its luma alone, about
+/// 70 % of the work of a colour decode for a baseline file (README "JPEG decoding").
 fn load_gray_only(path: &std::path::Path) -> Result<GrayF32> {
     let grey = lidarcam::image_decode::read_grey_image_file(path)?;
     Ok(gray_f32(&image::DynamicImage::ImageLuma8(grey)))
