@@ -6,8 +6,9 @@
 //! JPEG and PNG are decoded by the `image` crate (its `jpeg` feature is zune-jpeg, pure Rust);
 //! a grey consumer (the checkerboard of `calibrate intrinsics`) asks [`decode_bytes_grey`],
 //! which has zune-jpeg keep only a JPEG's luma: no chroma IDCT, upsampling or colour
-//! conversion (README "JPEG decoding" has what that saves). The raw encodings are pixel shuffles too small for a crate, written here with the
-//! conversions `cv_bridge` applies to them, so a log looks the same here as in ROS tools.
+//! conversion (README "JPEG decoding" has what that saves). The raw encodings are pixel
+//! shuffles too small for a crate, written here with the conversions `cv_bridge` applies to
+//! them, so a log looks the same here as in ROS tools.
 
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
@@ -233,7 +234,7 @@ fn decode_jpeg_luma(data: &[u8]) -> Result<Option<GrayImage>, ImageDecodeError> 
         })
 }
 
-/// BT.601 luma of RGB pixels, rounded (the weights in thousandths, as OpenCV's `RGB2GRAY`).
+/// BT.601 luma of RGB pixels, rounded (the weights in thousandths).
 fn bt601_grey(rgb: &RgbImage) -> GrayImage {
     GrayImage::from_fn(rgb.width(), rgb.height(), |x, y| {
         let [r, g, b] = rgb.get_pixel(x, y).0;
