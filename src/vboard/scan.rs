@@ -110,15 +110,85 @@ fn line_of(points: &[ScanPoint]) -> Option<(Line2, f64)> {
     Line2::fit(&pts)
 }
 
+/// Running sums of a point set's first and second moments, so that the scatter of any prefix
+/// or suffix of a segment comes in constant time.
+#[derive(Debug, Clone, Copy, Default)]
+struct Moments {
+    n: f64,
+    x: f64,
+    y: f64,
+    xx: f64,
+    xy: f64,
+    yy: f64,
+}
+
+impl Moments {
+    fn add(&mut self, p: Vector2<f64>) {
+        self.n += 1.0;
+        self.x += p.x;
+        self.y += p.y;
+        self.xx += p.x * p.x;
+        self.xy += p.x * p.y;
+        self.yy += p.y * p.y;
+    }
+
+    fn minus(&self, b: &Moments) -> Moments {
+        Moments {
+            n: self.n - b.n,
+            x: self.x - b.x,
+            y: self.y - b.y,
+            xx: self.xx - b.xx,
+            xy: self.xy - b.xy,
+            yy: self.yy - b.yy,
+        }
+    }
+
+    /// The total-least-squares line's sum of squared orthogonal residuals (the scatter
+    /// matrix's smaller eigenvalue, as [`Line2::fit`] computes it); `None` for fewer than two
+    /// points or points that all coincide, where [`Line2::fit`] finds no line either.
+    fn residual(&self) -> Option<f64> {
+        if self.n < 2.0 {
+            return None;
+        }
+        let cxx = self.xx - self.x * self.x / self.n;
+        let cxy = self.xy - self.x * self.y / self.n;
+        let cyy = self.yy - self.y * self.y / self.n;
+        let half_diff = 0.5 * (cxx - cyy);
+        let root = (half_diff * half_diff + cxy * cxy).sqrt();
+        if root < 1e-15 && cxx + cyy < 1e-15 {
+            return None;
+        }
+        Some((0.5 * (cxx + cyy) - root).max(0.0))
+    }
+}
+
 /// Best split of a segment into two lines; returns (split index, total squared residual).
+///
+/// Linear in the segment's length: the two parts' scatter comes from prefix sums of moments
+/// (taken about the segment's mean, which keeps the sums' cancellation harmless), not from a
+/// fit of each part at each split (quadratic: a 10^5-ray scan whose angles wrap the circle
+/// many times is one long segment).
 fn best_split(seg: &[ScanPoint], min_pts: usize) -> Option<(usize, f64)> {
     let m = seg.len();
+    if m == 0 {
+        return None;
+    }
+    let centre = seg.iter().map(|p| p.position.coords).sum::<Vector2<f64>>() / m as f64;
+    let mut prefix = Vec::with_capacity(m + 1);
+    let mut running = Moments::default();
+    prefix.push(running);
+    for p in seg {
+        running.add(p.position.coords - centre);
+        prefix.push(running);
+    }
+    let total = running;
     let mut best: Option<(usize, f64)> = None;
     for k in min_pts..=m.saturating_sub(min_pts) {
-        let (Some((_, ra)), Some((_, rb))) = (line_of(&seg[..k]), line_of(&seg[k..])) else {
+        let (Some(ra), Some(rb)) = (prefix[k].residual(), total.minus(&prefix[k]).residual())
+        else {
             continue;
         };
-        let cost = ra * ra * k as f64 + rb * rb * (m - k) as f64;
+        let cost = ra + rb;
         if best.is_none_or(|(_, c)| cost < c) {
             best = Some((k, cost));
         }
@@ -406,5 +476,67 @@ impl ScanBoardDetection {
     /// The detection's point for a wing end, by [`Wing`].
     pub fn end(&self, wing: Wing) -> Point2<f64> {
         self.ends[wing.index()]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The split a fit of each part at each split finds (the quadratic way).
+    fn best_split_by_fits(seg: &[ScanPoint], min_pts: usize) -> Option<(usize, f64)> {
+        let m = seg.len();
+        let mut best: Option<(usize, f64)> = None;
+        for k in min_pts..=m.saturating_sub(min_pts) {
+            let (Some((_, ra)), Some((_, rb))) = (line_of(&seg[..k]), line_of(&seg[k..])) else {
+                continue;
+            };
+            let cost = ra * ra * k as f64 + rb * rb * (m - k) as f64;
+            if best.is_none_or(|(_, c)| cost < c) {
+                best = Some((k, cost));
+            }
+        }
+        best
+    }
+
+    fn point(index: usize, x: f64, y: f64) -> ScanPoint {
+        ScanPoint {
+            index,
+            angle_rad: y.atan2(x),
+            range_m: x.hypot(y),
+            position: Point2::new(x, y),
+        }
+    }
+
+    #[test]
+    fn the_linear_split_matches_fitting_every_split() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for trial in 0..50 {
+            // A V far from the origin (where moment sums cancel worst), noisy, of random size.
+            let (ox, oy) = (rng.random_range(-5.0..5.0), rng.random_range(1.0..5.0));
+            let n = rng.random_range(6..80);
+            let corner = rng.random_range(3..n - 3);
+            let seg: Vec<ScanPoint> = (0..n)
+                .map(|i| {
+                    let t = i as f64 * 0.01;
+                    let c = corner as f64 * 0.01;
+                    let (x, y) = if i < corner {
+                        (t, 0.5 * (c - t))
+                    } else {
+                        (t, 0.8 * (t - c))
+                    };
+                    let noise = rng.random_range(-0.002..0.002);
+                    point(i, ox + x, oy + y + noise)
+                })
+                .collect();
+            let (k, cost) = best_split(&seg, 3).unwrap();
+            let (k_ref, cost_ref) = best_split_by_fits(&seg, 3).unwrap();
+            assert_eq!(k, k_ref, "trial {trial}");
+            assert!((cost - cost_ref).abs() <= 1e-9 * cost_ref.max(1e-12), "trial {trial}");
+        }
+        // Coincident points: neither way finds a line.
+        let same: Vec<ScanPoint> = (0..8).map(|i| point(i, 1.0, 1.0)).collect();
+        assert_eq!(best_split(&same, 3), best_split_by_fits(&same, 3));
     }
 }
