@@ -669,7 +669,11 @@ fn main() -> ExitCode {
             }) {
                 return ExitCode::SUCCESS;
             }
-            eprintln!("error: {e:#}");
+            // Each cause once, though many errors embed their source's text and return it too.
+            eprintln!(
+                "error: {}",
+                lidarcam::error_chain::render_chain(e.as_ref())
+            );
             ExitCode::FAILURE
         }
     }

@@ -84,6 +84,15 @@ pub enum SessionError {
         ranges: usize,
         intensities: usize,
     },
+    #[error(
+        "{path}: two poses have index {index} ({first} and {second}); each pose needs its own index"
+    )]
+    DuplicatePose {
+        path: PathBuf,
+        index: usize,
+        first: PathBuf,
+        second: PathBuf,
+    },
     #[error("{path}: pose {pose} has no scans for LiDAR `{lidar}`")]
     MissingLidar {
         path: PathBuf,
@@ -228,6 +237,19 @@ impl Session {
                 format: manifest.format,
                 version: manifest.version,
             });
+        }
+        // Poses are told apart (and their outputs named) by index: two with one index would
+        // mix up their truth and overwrite each other's overlays.
+        let mut seen: BTreeMap<usize, &PoseFiles> = BTreeMap::new();
+        for pose in &manifest.poses {
+            if let Some(first) = seen.insert(pose.index, pose) {
+                return Err(SessionError::DuplicatePose {
+                    path,
+                    index: pose.index,
+                    first: dir.join(&first.image),
+                    second: dir.join(&pose.image),
+                });
+            }
         }
         let truth_path = dir.join(TRUTH);
         let truth = if truth_path.exists() {

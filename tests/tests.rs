@@ -10,6 +10,8 @@ mod contours;
 mod detection;
 mod devices;
 mod end_to_end;
+mod hostile_causes;
+mod hostile_time;
 mod images;
 mod kobuki;
 mod live;

@@ -310,8 +310,37 @@ pub fn run_calibrate_checkerboard(
             let frame = read_cloud(path)?;
             append(&mut cloud, frame, path)?;
         }
+        let names = || {
+            shot.clouds
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(",")
+        };
+        // The LiDAR's corners are found in an intensity image: a cloud without intensities
+        // has nothing to find them in (said here, not as an "unusable image" later).
+        if cloud.intensity.is_none() {
+            return Err(anyhow!(
+                "shot {k} ({}): the cloud has no intensity field; the LiDAR's corners are found in its intensity image",
+                names()
+            ));
+        }
         if let Some(w) = window {
-            cloud = cloud.time_window(0.0, w);
+            // Counted from the first point's time, whatever the clock's base (Unix-epoch
+            // stamps, or seconds since the sensor started).
+            let first = cloud
+                .time
+                .as_ref()
+                .and_then(|t| t.iter().copied().filter(|t| t.is_finite()).reduce(f64::min));
+            let points = cloud.points.len();
+            cloud = cloud.time_window(first.unwrap_or(0.0), w);
+            if cloud.points.is_empty() {
+                return Err(anyhow!(
+                    "shot {k} ({}): time window empty: --window {w} s from the first point's time ({}) keeps none of its {points} points",
+                    names(),
+                    first.map_or("none: every point's time is NaN".into(), |t| format!("{t} s"))
+                ));
+            }
         }
         let (rgb, gray) = load_gray(&shot.image)?;
         if (rgb.width(), rgb.height()) != (cam.width, cam.height) {

@@ -45,6 +45,10 @@ pub enum KobukiCommand {
         /// Print a line every N poses (50 Hz feedback: 10 prints 5 a second).
         #[arg(long, default_value_t = 10)]
         every: usize,
+        /// Give up after this many seconds without a pose (silences and reconnections
+        /// counted in): the poses read by then are printed, with why, and the exit status is 1.
+        #[arg(long, default_value_t = 10.0, value_parser = crate::cli::lidar::parse_timeout)]
+        timeout: f64,
         /// One JSON object at the end: every pose and the driver's counters.
         #[arg(long)]
         json: bool,
@@ -116,16 +120,21 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
             angular,
             heading,
             every,
+            timeout,
             json,
         } => {
             let mut config = KobukiConfig::new(&port);
             config.odometry.heading = heading;
+            let timeout = std::time::Duration::from_secs_f64(timeout);
+            config.wait_limit = Some(timeout);
             let mut base = Kobuki::connect(config)?;
             base.set_interrupt(interrupted());
             let driving = linear != 0.0 || angular != 0.0;
             let start = Instant::now();
             let mut poses = Vec::new();
             let mut n = 0usize;
+            let mut last_pose = Instant::now();
+            let mut gave_up: Option<anyhow::Error> = None;
             if !json {
                 println!("stamp_s x_m y_m yaw_deg v_m_s w_rad_s");
             }
@@ -139,11 +148,22 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
                     Ok(r) => r,
                     Err(KobukiError::Interrupted { .. }) => break,
                     Err(e @ KobukiError::Silent { .. }) => {
+                        if last_pose.elapsed() >= timeout {
+                            gave_up = Some(anyhow::Error::new(e).context(format!(
+                                "{port}: gave up after {:.1} s without a pose (--timeout)",
+                                last_pose.elapsed().as_secs_f64()
+                            )));
+                            break;
+                        }
                         eprintln!("warning: {e}");
                         continue;
                     }
-                    Err(e) => return Err(e.into()),
+                    Err(e) => {
+                        gave_up = Some(e.into());
+                        break;
+                    }
                 };
+                last_pose = Instant::now();
                 n += 1;
                 let o = r.odom;
                 if json {
@@ -170,8 +190,8 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
                     );
                 }
             }
-            if driving {
-                base.set_velocity(0.0, 0.0)?;
+            if driving && let Err(e) = base.set_velocity(0.0, 0.0) {
+                gave_up.get_or_insert(e.into());
             }
             let stats = base.stats();
             if json {
@@ -180,6 +200,8 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
                     "heading": heading,
                     "poses": poses,
                     "stats": stats,
+                    "complete": gave_up.is_none(),
+                    "gave_up": gave_up.as_ref().map(|e| lidarcam::error_chain::render_chain(e.as_ref())),
                 }))?;
             } else {
                 eprintln!(
@@ -189,6 +211,9 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
                     stats.decode.skipped_bytes,
                     stats.reconnects
                 );
+            }
+            if let Some(e) = gave_up {
+                return Err(e);
             }
         }
         KobukiCommand::Emulate {

@@ -44,6 +44,11 @@ pub enum LidarCommand {
         /// Also save every byte sent and received, in order, for `lidar decode`.
         #[arg(long)]
         capture: Option<PathBuf>,
+        /// Give up after waiting this many seconds for the device's answers on connect, or for
+        /// any one revolution (every scan restart and reconnection counted in); the
+        /// revolutions read by then are printed, with why it gave up, and the exit status is 1.
+        #[arg(long, default_value_t = 10.0, value_parser = parse_timeout)]
+        timeout: f64,
         #[arg(long)]
         json: bool,
     },
@@ -132,6 +137,15 @@ pub fn wait_for(duration: Option<f64>) {
     }
 }
 
+/// A `--timeout` in seconds: finite and positive.
+pub fn parse_timeout(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(t) if t.is_finite() && t > 0.0 && t < 1e9 => Ok(t),
+        Ok(t) => Err(format!("{t} is not a positive number of seconds")),
+        Err(e) => Err(format!("`{s}`: {e}")),
+    }
+}
+
 pub fn parse_serial(s: &str) -> Result<[u8; 16]> {
     let s = s.trim();
     if s.len() > 32 || !s.len().is_multiple_of(2) || !s.chars().all(|c| c.is_ascii_hexdigit()) {
@@ -217,27 +231,47 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             mode,
             count,
             capture,
+            timeout,
             json,
         } => {
-            let mut lidar = Rplidar::connect(RplidarConfig::new(&port, baud))?;
+            let mut config = RplidarConfig::new(&port, baud);
+            config.wait_limit = Some(Duration::from_secs_f64(timeout));
+            let mut lidar = Rplidar::connect(config)?;
             if let Some(path) = &capture {
                 let file = std::fs::File::create(path)
                     .with_context(|| format!("creating {}", path.display()))?;
                 lidar.set_capture(Box::new(std::io::BufWriter::new(file)));
             }
+            lidar.set_interrupt(interrupted());
             let mode = lidar.choose_mode(mode.as_deref())?;
             lidar.start_scan(&mode)?;
-            let mut scans = Vec::with_capacity(count);
+            let mut scans = Vec::with_capacity(count.min(1 << 16));
+            // A wait that gives up (or a device gone for good) ends the command with what it
+            // has: the revolutions so far are still printed, then the error says why.
+            let mut gave_up = None;
             for _ in 0..count {
-                scans.push(lidar.next_scan()?);
+                match lidar.next_scan() {
+                    Ok(scan) => scans.push(scan),
+                    Err(e) => {
+                        gave_up = Some(e);
+                        break;
+                    }
+                }
             }
-            lidar.stop()?;
+            if let Err(e) = lidar.stop()
+                && gave_up.is_none()
+            {
+                gave_up = Some(e);
+            }
             let stats = lidar.stats();
             if json {
                 print_json(&json!({
                     "mode": {"id": mode.id, "name": mode.name},
                     "scans": scans,
                     "stats": stats,
+                    "requested": count,
+                    "complete": gave_up.is_none(),
+                    "gave_up": gave_up.as_ref().map(|e| e.to_string()),
                 }))?;
             } else {
                 println!(
@@ -263,10 +297,19 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                     stats.decode.skipped_bytes, stats.decode.resyncs
                 );
             }
+            if let Some(e) = gave_up {
+                return Err(anyhow::Error::new(e).context(format!(
+                    "{} of {count} revolution(s) read",
+                    scans.len()
+                )));
+            }
         }
         LidarCommand::Decode { input, json } => {
-            let bytes =
-                std::fs::read(&input).with_context(|| format!("reading {}", input.display()))?;
+            // A FIFO without a writer is waited on for a while, not for ever.
+            let mut bytes = Vec::new();
+            lidarcam::input::open_for_reading(&input, lidarcam::input::STREAM_WAIT)
+                .and_then(|mut f| std::io::Read::read_to_end(&mut f, &mut bytes))
+                .with_context(|| format!("reading {}", input.display()))?;
             let decoded = decode_capture(&bytes);
             if json {
                 print_json(&json!({

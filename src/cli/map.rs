@@ -7,7 +7,10 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use lidarcam::contour::detect::ContourDetector;
-use lidarcam::map::build::{ContourSource, MapConfig, MapReport, MapResult, build_map};
+use lidarcam::log::reader::LogReader;
+use lidarcam::map::build::{
+    ContourSource, MapConfig, MapReport, MapResult, build_map, build_map_from,
+};
 use lidarcam::map::write::write_map_outputs;
 use lidarcam::rig::Rig;
 
@@ -64,6 +67,29 @@ pub fn map_log(
 ) -> Result<MapResult> {
     let rig = Rig::load(rig_path)?;
     let detector = ContourDetector::load_or_shipped(model)?;
+    // A log through a FIFO or a pipe (`--log /dev/stdin`) is read whole into a temporary file
+    // first (the readers seek); another file that is not regular (a device) is refused.
+    let spooled = if lidarcam::input::is_stream(log) {
+        Some(
+            lidarcam::input::spool_stream(log, lidarcam::input::STREAM_WAIT, |head| {
+                looks_like_a_log(head).then_some(()).ok_or_else(|| {
+                    format!(
+                        "not an MCAP file, ROS 1 bag or rosbag2 sqlite3 file: its first bytes are {head:02x?}"
+                    )
+                })
+            })
+            .with_context(|| format!("reading the log stream {}", log.display()))?,
+        )
+    } else {
+        let meta =
+            std::fs::metadata(log).with_context(|| format!("reading {}", log.display()))?;
+        anyhow::ensure!(
+            meta.is_file() || meta.is_dir(),
+            "{}: not a regular file, a directory or a pipe; give the log's path",
+            log.display()
+        );
+        None
+    };
     let bar = if show_progress && std::io::stderr().is_terminal() {
         let b = ProgressBar::new(0);
         b.set_style(
@@ -86,19 +112,41 @@ pub fn map_log(
             b.set_message(format!("{} frames, {rate:.1} frames/s", p.frames));
         }
     };
-    let result = build_map(
-        &rig,
-        rig_path,
-        log,
-        &ContourSource::Cnn(&detector),
-        config,
-        &mut on_progress,
-    )
+    let result = match &spooled {
+        Some(s) => LogReader::open(&s.path)
+            .map_err(lidarcam::map::build::MapError::from)
+            .and_then(|mut reader| {
+                build_map_from(
+                    &rig,
+                    rig_path,
+                    log,
+                    &mut reader,
+                    &ContourSource::Cnn(&detector),
+                    config,
+                    &mut on_progress,
+                )
+            }),
+        None => build_map(
+            &rig,
+            rig_path,
+            log,
+            &ContourSource::Cnn(&detector),
+            config,
+            &mut on_progress,
+        ),
+    }
     .with_context(|| format!("mapping {}", log.display()))?;
     if let Some(b) = bar {
         b.finish_and_clear();
     }
     Ok(result)
+}
+
+/// Whether `head` (a log's first bytes) starts as a log format the readers know.
+fn looks_like_a_log(head: &[u8]) -> bool {
+    head.starts_with(mcap::MAGIC)
+        || head.starts_with(lidarcam::log::rosbag1::MAGIC)
+        || head.starts_with(lidarcam::log::rosbag2::SQLITE_MAGIC)
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -219,6 +267,10 @@ pub fn run(args: MapArgs) -> Result<()> {
         },
         ..MapConfig::default()
     };
+    anyhow::ensure!(
+        args.max_frames != Some(0),
+        "--max-frames 0: no frames requested (give 1 or more, or leave it out to map every frame)"
+    );
     anyhow::ensure!(
         args.voxel.is_finite() && args.voxel > 0.0,
         "--voxel must be a positive number of metres"

@@ -37,6 +37,10 @@ pub enum ContourError {
         "{path}: the model takes {found}, expected a [1, 3, {MODEL_SIZE}, {MODEL_SIZE}] f32 image"
     )]
     InputShape { path: PathBuf, found: String },
+    #[error(
+        "{path}: the model gives {found}, expected one probability per input pixel ([1, 1, {MODEL_SIZE}, {MODEL_SIZE}])"
+    )]
+    OutputShape { path: PathBuf, found: String },
     #[error("inference failed: {0}")]
     Run(String),
     #[error("the image is empty ({0}x{1})")]
@@ -143,6 +147,17 @@ impl ContourDetector {
             .and_then(|m| m.into_optimized())
             .and_then(|m| m.into_runnable())
             .map_err(model_err)?;
+        // The output is checked at load too: a model of another output shape would fail on
+        // every frame, each failure far from its cause.
+        if let Ok(fact) = plan.model().output_fact(0)
+            && let Some(dims) = fact.shape.as_concrete()
+            && dims.iter().product::<usize>() != MODEL_SIZE * MODEL_SIZE
+        {
+            return Err(ContourError::OutputShape {
+                path: path.to_path_buf(),
+                found: format!("{dims:?}"),
+            });
+        }
         Ok(ContourDetector {
             plan,
             threshold: 0.2,

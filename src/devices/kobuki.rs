@@ -39,6 +39,10 @@ pub struct KobukiConfig {
     pub latency_s: f64,
     /// How long to keep trying to reconnect before giving up.
     pub reconnect_timeout: Duration,
+    /// The longest wait for one feedback frame, every reconnection on the way counted in:
+    /// past it [`KobukiError::GaveUp`]. Without it a base that hangs up every fraction of a
+    /// second is reconnected for ever. `None`: no limit.
+    pub wait_limit: Option<Duration>,
 }
 
 impl KobukiConfig {
@@ -49,6 +53,7 @@ impl KobukiConfig {
             odometry: OdometryConfig::kobuki(),
             latency_s: 0.001,
             reconnect_timeout: Duration::from_secs(30),
+            wait_limit: Some(Duration::from_secs(30)),
         }
     }
 }
@@ -85,6 +90,15 @@ pub enum KobukiError {
     },
     #[error("{port}: the base did not come back within {seconds} s")]
     NotBack { port: String, seconds: u64 },
+    #[error(
+        "{port}: gave up waiting for a feedback frame after {seconds:.1} s: the base went away {drop_outs} times and came back {reconnects} times meanwhile"
+    )]
+    GaveUp {
+        port: String,
+        seconds: f64,
+        drop_outs: u64,
+        reconnects: u64,
+    },
     #[error("{port}: interrupted while waiting for the base")]
     Interrupted { port: String },
 }
@@ -228,6 +242,11 @@ pub struct Kobuki {
     interrupt: Option<Arc<AtomicBool>>,
     /// The last frame's items that are not odometry (versions, gains), for requests.
     extras: Vec<Feedback>,
+    /// The wait for a frame in progress: its start, its end ([`KobukiConfig::wait_limit`]),
+    /// and the drop-out and reconnection counts when it began.
+    wait: Option<(Instant, Instant, u64, u64)>,
+    /// Times the base went away (counted when noticed, whether or not it came back).
+    drop_outs: u64,
 }
 
 fn open_port(config: &KobukiConfig) -> Result<Box<dyn SerialPort>, KobukiError> {
@@ -258,6 +277,8 @@ impl Kobuki {
             last_seen: None,
             interrupt: None,
             extras: Vec::new(),
+            wait: None,
+            drop_outs: 0,
         };
         base.await_feedback()?;
         Ok(base)
@@ -368,7 +389,35 @@ impl Kobuki {
     /// (call again to keep waiting).
     pub fn next_frame(&mut self) -> Result<FeedbackFrame, KobukiError> {
         let wait_start = Instant::now();
+        self.wait = self.config.wait_limit.map(|l| {
+            (
+                wait_start,
+                wait_start + l,
+                self.drop_outs,
+                self.stats.reconnects,
+            )
+        });
+        let result = self.wait_for_frame(wait_start);
+        self.wait = None;
+        result
+    }
+
+    /// `Some(GaveUp)` once the wait for a frame has run past its limit.
+    fn past_wait_limit(&self) -> Option<KobukiError> {
+        let (started, deadline, drop_outs, reconnects) = self.wait?;
+        (Instant::now() >= deadline).then(|| KobukiError::GaveUp {
+            port: self.config.port.clone(),
+            seconds: started.elapsed().as_secs_f64(),
+            drop_outs: self.drop_outs - drop_outs,
+            reconnects: self.stats.reconnects - reconnects,
+        })
+    }
+
+    fn wait_for_frame(&mut self, wait_start: Instant) -> Result<FeedbackFrame, KobukiError> {
         loop {
+            if let Some(e) = self.past_wait_limit() {
+                return Err(e);
+            }
             if self.interrupted() {
                 return Err(KobukiError::Interrupted {
                     port: self.config.port.clone(),
@@ -580,6 +629,7 @@ impl Kobuki {
     /// too.
     fn reconnect(&mut self) -> Result<(), KobukiError> {
         ::log::warn!("{}: base gone, reconnecting", self.config.port);
+        self.drop_outs += 1;
         let deadline = Instant::now() + self.config.reconnect_timeout;
         self.past_decode = self.past_decode + self.decoder.stats;
         loop {
@@ -587,6 +637,9 @@ impl Kobuki {
                 return Err(KobukiError::Interrupted {
                     port: self.config.port.clone(),
                 });
+            }
+            if let Some(e) = self.past_wait_limit() {
+                return Err(e);
             }
             if Instant::now() >= deadline {
                 return Err(KobukiError::NotBack {

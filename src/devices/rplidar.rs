@@ -28,6 +28,8 @@ use crate::rplidar::{
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
 /// The probe on connect (the SDK's `connect()`).
 pub const PROBE_TIMEOUT: Duration = Duration::from_millis(500);
+/// [`RplidarConfig::wait_limit`] unless set: as long as a reconnection may take.
+pub const DEFAULT_WAIT_LIMIT: Duration = Duration::from_secs(30);
 /// Read slice: how long one `read` may block.
 const READ_SLICE: Duration = Duration::from_millis(20);
 /// The accessory board's PWM when the device does not say (the SDK's fallback).
@@ -44,6 +46,12 @@ pub struct RplidarConfig {
     pub expected_serial: Option<String>,
     /// How long to keep trying to reconnect before giving up.
     pub reconnect_timeout: Duration,
+    /// The longest wait for one thing from the device (the answers on connect, one complete
+    /// revolution), counting every retry, scan restart and reconnection on the way: past it
+    /// the wait ends in [`DriverError::GaveUp`], which says why. Without it a device that
+    /// sends only junk, drops most bytes or hangs up every fraction of a second is retried
+    /// for ever. `None`: no limit.
+    pub wait_limit: Option<Duration>,
 }
 
 impl RplidarConfig {
@@ -53,6 +61,7 @@ impl RplidarConfig {
             baud,
             expected_serial: None,
             reconnect_timeout: Duration::from_secs(30),
+            wait_limit: Some(DEFAULT_WAIT_LIMIT),
         }
     }
 }
@@ -81,6 +90,14 @@ pub enum DriverError {
     },
     #[error("{port}: the device did not come back within {seconds} s")]
     NotBack { port: String, seconds: u64 },
+    #[error("{port}: gave up waiting for {waiting_for} after {seconds:.1} s: {why}")]
+    GaveUp {
+        port: String,
+        waiting_for: String,
+        seconds: f64,
+        /// What happened meanwhile: the likely cause, then the counts.
+        why: String,
+    },
     #[error("{port}: interrupted while waiting for the device")]
     Interrupted { port: String },
     #[error("{port}: device serial {found}, expected {expected}")]
@@ -146,6 +163,20 @@ pub struct Rplidar {
     interrupt: Option<Arc<AtomicBool>>,
     /// Non-fatal problems (DTR on a pseudo-terminal, ...), oldest first.
     pub warnings: Vec<String>,
+    /// When the wait in progress gives up ([`RplidarConfig::wait_limit`]), what it waits for,
+    /// and the counters when it began (to say why it gave up).
+    wait: Option<Wait>,
+    /// Times the device went away (counted when noticed, whether or not it came back).
+    drop_outs: u64,
+}
+
+/// One bounded wait: for the connection's answers or for a revolution.
+struct Wait {
+    deadline: Instant,
+    started: Instant,
+    what: &'static str,
+    stats: DriverStats,
+    drop_outs: u64,
 }
 
 fn open_port(config: &RplidarConfig) -> Result<Box<dyn SerialPort>, DriverError> {
@@ -185,8 +216,13 @@ impl Rplidar {
             capture: None,
             interrupt: None,
             warnings: Vec::new(),
+            wait: None,
+            drop_outs: 0,
         };
-        lidar.handshake()?;
+        lidar.begin_wait("the device's answers on connect");
+        let result = lidar.handshake();
+        lidar.wait = None;
+        result?;
         Ok(lidar)
     }
 
@@ -263,6 +299,58 @@ impl Rplidar {
         self.interrupt
             .as_ref()
             .is_some_and(|f| f.load(Ordering::SeqCst))
+    }
+
+    /// Starts a wait bounded by [`RplidarConfig::wait_limit`].
+    fn begin_wait(&mut self, what: &'static str) {
+        self.wait = self.config.wait_limit.map(|limit| {
+            let now = Instant::now();
+            Wait {
+                deadline: now + limit,
+                started: now,
+                what,
+                stats: self.stats(),
+                drop_outs: self.drop_outs,
+            }
+        });
+    }
+
+    /// The end of the wait in progress, if any.
+    fn wait_deadline(&self) -> Option<Instant> {
+        self.wait.as_ref().map(|w| w.deadline)
+    }
+
+    /// `Some(GaveUp)` once the wait in progress has run past its limit.
+    fn past_wait_limit(&self) -> Option<DriverError> {
+        let w = self.wait.as_ref()?;
+        if Instant::now() < w.deadline {
+            return None;
+        }
+        let now = self.stats();
+        let samples = now.decode.samples - w.stats.decode.samples;
+        let skipped = now.decode.skipped_bytes - w.stats.decode.skipped_bytes;
+        let checksum = now.decode.checksum_errors - w.stats.decode.checksum_errors;
+        let restarts = now.restarts - w.stats.restarts;
+        let reconnects = now.reconnects - w.stats.reconnects;
+        let drop_outs = self.drop_outs - w.drop_outs;
+        // The likeliest cause first, from what the counters saw.
+        let cause = if drop_outs > 0 {
+            "the device kept going away"
+        } else if samples == 0 && skipped > 0 {
+            "only undecodable bytes came (junk, or another baud rate)"
+        } else if samples == 0 {
+            "the device sent no samples"
+        } else {
+            "samples came but no revolution completed (bytes lost on the line?)"
+        };
+        Some(DriverError::GaveUp {
+            port: self.config.port.clone(),
+            waiting_for: w.what.to_string(),
+            seconds: w.started.elapsed().as_secs_f64(),
+            why: format!(
+                "{cause}; meanwhile {samples} samples, {skipped} bytes skipped, {checksum} checksum errors, {restarts} scan restarts, {drop_outs} drop-outs, {reconnects} reconnections"
+            ),
+        })
     }
 
     fn record(&mut self, bytes: &[u8]) {
@@ -374,6 +462,11 @@ impl Rplidar {
         self.send(bytes)?;
         let deadline = Instant::now() + timeout;
         loop {
+            if deadline > self.wait_deadline().unwrap_or(deadline)
+                && let Some(e) = self.past_wait_limit()
+            {
+                return Err(e);
+            }
             self.pump()?;
             let mut found = None;
             for e in self.events.drain(..) {
@@ -589,6 +682,11 @@ impl Rplidar {
         self.send(&req)?;
         let deadline = Instant::now() + REQUEST_TIMEOUT;
         loop {
+            if deadline > self.wait_deadline().unwrap_or(deadline)
+                && let Some(e) = self.past_wait_limit()
+            {
+                return Err(e);
+            }
             self.pump()?;
             let started = self.events.drain(..).any(|e| {
                 matches!(e, Event::LoopStarted { data_type, .. } if data_type == mode.answer_type)
@@ -610,13 +708,25 @@ impl Rplidar {
 
     /// The next complete revolution. A stall of 2 s restarts the scan; a device that went away
     /// is reconnected (the same serial number required) and the scan restarted, for up to the
-    /// configured reconnect timeout.
+    /// configured reconnect timeout. The whole wait, retries included, is bounded by
+    /// [`RplidarConfig::wait_limit`].
     pub fn next_scan(&mut self) -> Result<LaserScan, DriverError> {
         let Some(mode) = self.scanning.clone() else {
             return Err(self.protocol("next_scan called before start_scan".into()));
         };
+        self.begin_wait("a complete revolution");
+        let result = self.wait_for_scan(&mode);
+        self.wait = None;
+        result
+    }
+
+    fn wait_for_scan(&mut self, mode: &ScanMode) -> Result<LaserScan, DriverError> {
+        let mode = mode.clone();
         let mut last_progress = Instant::now();
         loop {
+            if let Some(e) = self.past_wait_limit() {
+                return Err(e);
+            }
             if self.interrupted() {
                 return Err(DriverError::Interrupted {
                     port: self.config.port.clone(),
@@ -661,6 +771,7 @@ impl Rplidar {
     /// Reopens the port until the same device answers, then restarts `mode`.
     fn reconnect(&mut self, mode: &ScanMode) -> Result<(), DriverError> {
         ::log::warn!("{}: device gone, reconnecting", self.config.port);
+        self.drop_outs += 1;
         let deadline = Instant::now() + self.config.reconnect_timeout;
         let serial = self.info.serial_hex();
         self.past_decode = self.past_decode + self.decoder.stats;
@@ -669,6 +780,9 @@ impl Rplidar {
                 return Err(DriverError::Interrupted {
                     port: self.config.port.clone(),
                 });
+            }
+            if let Some(e) = self.past_wait_limit() {
+                return Err(e);
             }
             if Instant::now() >= deadline {
                 return Err(DriverError::NotBack {

@@ -256,6 +256,8 @@ pub fn build_map_from(
         undecodable: BTreeMap::new(),
         messages_undecodable: 0,
         frames_failed: 0,
+        frames_beyond_max: 0,
+        detector_failures: None,
         contours: 0,
         contours_unplaced: 0,
         odom_from_topic: false,
@@ -272,10 +274,8 @@ pub fn build_map_from(
         e.1 += 1;
         state.route(&msg, &topics, &mut frames_out);
         for frame in frames_out.drain(..) {
-            if config
-                .max_frames
-                .is_some_and(|m| state.pairer.counts.frames as usize > m)
-            {
+            if config.max_frames.is_some_and(|m| frame.index >= m) {
+                state.frames_beyond_max += 1;
                 continue;
             }
             state.map_frame(&map_rig, config, contours, &noise, frame);
@@ -300,6 +300,7 @@ pub fn build_map_from(
     state.pairer.finish_into(&mut frames_out);
     for frame in frames_out.drain(..) {
         if config.max_frames.is_some_and(|m| frame.index >= m) {
+            state.frames_beyond_max += 1;
             continue;
         }
         state.map_frame(&map_rig, config, contours, &noise, frame);
@@ -328,10 +329,32 @@ pub fn build_map_from(
     if !has(&topics.odom) && !has("/tf") {
         missing.push(format!("{} (or /tf)", topics.odom));
     }
-    let mapped = state.pairer.counts.frames - state.frames_failed;
+    // Frames paired past --max-frames were not mapped: they count as neither mapped nor failed.
+    let mapped = state.pairer.counts.frames - state.frames_failed - state.frames_beyond_max;
     let images_undecodable: u64 = state.undecodable.values().map(|r| r.count).sum();
     if mapped == 0 {
-        let reason = if images_undecodable > 0 {
+        // A topic of the expected name but another type (`--odom-topic /tf`) is its own cause.
+        let wrong_type = state.seen.get(&topics.odom).and_then(|(ty, _)| {
+            (!ty.ends_with("Odometry")).then(|| {
+                let hint = if ty.contains("TFMessage") {
+                    " (leave --odom-topic out: /tf is read when the log has no odometry topic)"
+                } else {
+                    ""
+                };
+                format!(
+                    "the odometry topic {} is of type {ty}, not nav_msgs/msg/Odometry{hint}",
+                    topics.odom
+                )
+            })
+        });
+        let reason = if let Some(wrong) = wrong_type {
+            wrong
+        } else if let Some((count, first)) = &state.detector_failures {
+            format!(
+                "the contour detector failed on {count} of {} paired camera frames, first: {first}",
+                state.pairer.counts.frames - state.frames_beyond_max
+            )
+        } else if images_undecodable > 0 {
             let why: Vec<String> = state
                 .undecodable
                 .iter()
@@ -491,6 +514,10 @@ struct State {
     undecodable: BTreeMap<String, UndecodableReason>,
     messages_undecodable: u64,
     frames_failed: u64,
+    /// Frames paired past `max_frames`, not mapped.
+    frames_beyond_max: u64,
+    /// Frames the contour detector failed on, and the first error.
+    detector_failures: Option<(u64, String)>,
     contours: u64,
     contours_unplaced: u64,
     odom_from_topic: bool,
@@ -639,7 +666,11 @@ impl State {
         let (detected, edge_image) = match contours {
             ContourSource::Cnn(d) => match d.detect(&image) {
                 Ok(d) => (d.objects, Some(d.edges)),
-                Err(_) => {
+                Err(e) => {
+                    let failures = self
+                        .detector_failures
+                        .get_or_insert_with(|| (0, format!("at {:.3} s: {e}", frame.stamp_s)));
+                    failures.0 += 1;
                     self.frames_failed += 1;
                     return;
                 }

@@ -1,0 +1,152 @@
+//! Opening inputs that may not be regular files (a FIFO, `/dev/stdin` as a pipe) without
+//! blocking for ever, and spooling a streamed log to a file the seeking readers can use.
+
+use std::fs::{File, OpenOptions};
+use std::io::{self, Read, Write};
+use std::os::fd::AsRawFd;
+use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// How long an input that is a FIFO may take to get a writer and its first bytes.
+pub const STREAM_WAIT: Duration = Duration::from_secs(10);
+
+/// Whether `path` is a FIFO or a pipe (as `/dev/stdin` is under `cat log | lidarcam ...`).
+pub fn is_stream(path: &Path) -> bool {
+    std::fs::metadata(path).is_ok_and(|m| m.file_type().is_fifo())
+}
+
+/// Opens `path` for reading. A FIFO is opened without blocking (a plain open waits for a
+/// writer for ever) and then waited on for at most `wait` for its first bytes, or for a writer
+/// that came and went; after that its reads block as usual.
+pub fn open_for_reading(path: &Path, wait: Duration) -> io::Result<File> {
+    if !is_stream(path) {
+        return File::open(path);
+    }
+    let file = OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)?;
+    let fd = file.as_raw_fd();
+    let mut poll = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let millis = wait.as_millis().min(i32::MAX as u128) as i32;
+    // SAFETY: one valid pollfd for a descriptor this function owns.
+    let ready = unsafe { libc::poll(&mut poll, 1, millis) };
+    if ready < 0 {
+        return Err(io::Error::last_os_error());
+    }
+    if ready == 0 {
+        return Err(io::Error::new(
+            io::ErrorKind::TimedOut,
+            format!(
+                "a FIFO that no program wrote to within {:.0} s (is its writer running?)",
+                wait.as_secs_f64()
+            ),
+        ));
+    }
+    // SAFETY: F_GETFL/F_SETFL on a descriptor this function owns.
+    unsafe {
+        let flags = libc::fcntl(fd, libc::F_GETFL);
+        if flags < 0 || libc::fcntl(fd, libc::F_SETFL, flags & !libc::O_NONBLOCK) < 0 {
+            return Err(io::Error::last_os_error());
+        }
+    }
+    Ok(file)
+}
+
+/// A streamed input copied to a temporary file, removed when this is dropped.
+pub struct Spooled {
+    pub path: PathBuf,
+}
+
+impl Drop for Spooled {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Copies the stream at `path` (a FIFO or pipe) into a temporary file, for readers that seek:
+/// a log on stdin is read whole first. `accept` sees the first bytes (up to 16) and may refuse
+/// the stream before the rest is read.
+pub fn spool_stream(
+    path: &Path,
+    wait: Duration,
+    accept: impl Fn(&[u8]) -> Result<(), String>,
+) -> io::Result<Spooled> {
+    let mut from = open_for_reading(path, wait)?;
+    let mut head = [0u8; 16];
+    let mut got = 0;
+    while got < head.len() {
+        match from.read(&mut head[got..])? {
+            0 => break,
+            n => got += n,
+        }
+    }
+    accept(&head[..got]).map_err(io::Error::other)?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "stream".into());
+    let spooled = Spooled {
+        path: std::env::temp_dir().join(format!("lidarcam-{}-{name}.spool", std::process::id())),
+    };
+    let mut to = File::create(&spooled.path)?;
+    to.write_all(&head[..got])?;
+    io::copy(&mut from, &mut to)?;
+    to.sync_all()?;
+    Ok(spooled)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fifo(name: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("lidarcam-input-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_file(&p);
+        let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+        // SAFETY: a NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        p
+    }
+
+    #[test]
+    fn a_fifo_without_a_writer_times_out() {
+        let p = fifo("nowriter");
+        let t = std::time::Instant::now();
+        let e = open_for_reading(&p, Duration::from_millis(300)).unwrap_err();
+        assert_eq!(e.kind(), io::ErrorKind::TimedOut);
+        assert!(t.elapsed() < Duration::from_secs(3));
+        assert!(e.to_string().contains("FIFO"), "{e}");
+        std::fs::remove_file(p).ok();
+    }
+
+    #[test]
+    fn a_fifo_with_a_writer_is_spooled_whole() {
+        let p = fifo("writer");
+        let data: Vec<u8> = (0..200_000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let (p2, d2) = (p.clone(), data.clone());
+        let writer = std::thread::spawn(move || {
+            std::fs::OpenOptions::new()
+                .write(true)
+                .open(&p2)
+                .unwrap()
+                .write_all(&d2)
+                .unwrap();
+        });
+        let spooled = spool_stream(&p, Duration::from_secs(10), |head| {
+            (head == &data[..16]).then_some(()).ok_or("bad head".into())
+        })
+        .unwrap();
+        writer.join().unwrap();
+        assert_eq!(std::fs::read(&spooled.path).unwrap(), data);
+        let kept = spooled.path.clone();
+        drop(spooled);
+        assert!(!kept.exists());
+        std::fs::remove_file(p).ok();
+    }
+}
