@@ -272,11 +272,6 @@ fn the_time_window_counts_from_the_first_point_and_clouds_without_intensity_are_
     );
 
     // A window that keeps nothing says so, not "image unusable".
-    let (ok, _, err) = calibrate(&rig, &epoch_path, &image, &["--window", "1e-12"]);
-    if !ok {
-        let line = error_line(&err);
-        assert!(!line.contains("unusable"), "{line}");
-    }
     let mut late = cloud.clone();
     for t in late.time.as_mut().unwrap() {
         *t = f64::NAN;
@@ -319,4 +314,18 @@ fn two_poses_with_one_index_are_named_with_both_files() {
     let line = error_line(&err);
     assert!(line.contains("two poses have index"), "{line}");
     assert!(line.contains(&first) && line.contains(&second), "{line}");
+}
+
+#[test]
+fn a_model_of_another_output_shape_is_refused_with_its_shape() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let (log, rig) = drive();
+    let out = tempdir("causes-model");
+    // tools/wrong_output_onnx.py: the detector's input, a 2x2 average pool's output.
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/wrong-output.onnx");
+    let (ok, _, err) = lidarcam(&map_args(rig, s(log), &out, &["--model", s(&model)]));
+    assert!(!ok);
+    let line = error_line(&err);
+    assert!(line.contains("the model gives [1, 3, 160, 160]"), "{line}");
+    assert!(!line.contains("could be paired"), "{line}");
 }

@@ -137,8 +137,13 @@ fn lidar_scan_gives_up_on_a_device_that_keeps_hanging_up() {
         "{}",
         r.stderr
     );
+    // A hang-up leaves the port either gone (noticed as a drop-out) or silent.
     if r.stderr.contains("gave up waiting for a complete revolution") {
-        assert!(r.stderr.contains("kept going away"), "{}", r.stderr);
+        assert!(
+            r.stderr.contains("kept going away") || r.stderr.contains("fell silent"),
+            "{}",
+            r.stderr
+        );
     }
 }
 
@@ -155,40 +160,46 @@ fn a_healthy_lidar_scan_is_complete_within_its_timeout() {
 }
 
 #[test]
-fn kobuki_odom_gives_up_on_a_base_that_keeps_hanging_up() {
+fn kobuki_odom_gives_up_on_a_base_gone_for_good_with_the_poses_it_has() {
     let _exclusive = crate::common::cpu_exclusive();
-    let mut config = KobukiEmulatorConfig::new(link_path("hostile-kobuki"));
-    config.faults = Faults {
-        hangup_every_s: Some(0.2),
-        down_for_s: 0.05,
-        ..Faults::default()
-    };
-    let emu = kobuki_emulator::spawn(config).unwrap();
+    let emu = kobuki_emulator::spawn(KobukiEmulatorConfig::new(link_path("hostile-kobuki")))
+        .unwrap();
     let port = emu.link().to_str().unwrap().to_string();
-    // 100000 poses would take half an hour: the deadline must end it.
-    let r = run(&[
-        "kobuki",
-        "odom",
-        "--port",
-        &port,
-        "--count",
-        "100000",
-        "--timeout",
-        "2",
-        "--json",
-    ]);
-    assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
-    // A base that hangs up every 0.2 s still sends frames in between: the command either
-    // keeps reading poses (it runs until the count, so the test stops it by its length) or
-    // gives up with a reason. Either way it must not stall past the deadline without a pose.
-    assert!(r.seconds < 60.0, "{:.1} s", r.seconds);
-    if r.status != Some(0) {
-        assert!(
-            r.stderr.contains("gave up") || r.stderr.contains("went away"),
-            "{}",
-            r.stderr
-        );
+    // 100000 poses would take half an hour: the base goes away for good first.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_lidarcam"))
+        .args([
+            "kobuki", "odom", "--port", &port, "--count", "100000", "--timeout", "2", "--json",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(2500));
+    emu.stop();
+    let gone = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if gone.elapsed() > Duration::from_secs_f64(2.0 + SLACK_S + 30.0) {
+            child.kill().ok();
+            panic!("kobuki odom still waiting {:.0} s after the base went away", gone.elapsed().as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_millis(50));
     }
+    let seconds = gone.elapsed().as_secs_f64();
+    let out = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(seconds < 2.0 + SLACK_S, "{seconds:.1} s after the base went away: {stderr}");
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.contains("gave up"), "{stderr}");
+    let v: serde_json::Value =
+        serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout} / {stderr}"));
+    assert_eq!(v["complete"], false);
+    assert!(v["gave_up"].as_str().unwrap().contains("gave up"), "{v}");
+    // The poses read while the base was there are kept (50 Hz for about 2 s).
+    assert!(v["poses"].as_array().unwrap().len() > 20, "{}", v["poses"]);
 }
 
 #[test]
@@ -251,7 +262,7 @@ fn a_scan_wrapping_the_circle_many_times_is_processed_in_linear_time() {
     let start = Instant::now();
     let result = detect_in_scans(&[scan.clone(), scan], &board, &ScanDetectorConfig::default());
     let took = start.elapsed();
-    // A circle of constant range holds no V: nothing is found, quickly (quadratic: minutes).
+    // A circle of constant range holds no V: nothing is found, and quickly.
     assert!(result.is_err());
     assert!(
         took < Duration::from_secs(5),

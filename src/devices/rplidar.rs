@@ -168,6 +168,8 @@ pub struct Rplidar {
     wait: Option<Wait>,
     /// Times the device went away (counted when noticed, whether or not it came back).
     drop_outs: u64,
+    /// When bytes last came (a device that hung up may leave the port silent, not gone).
+    last_bytes: Option<Instant>,
 }
 
 /// One bounded wait: for the connection's answers or for a revolution.
@@ -218,6 +220,7 @@ impl Rplidar {
             warnings: Vec::new(),
             wait: None,
             drop_outs: 0,
+            last_bytes: None,
         };
         lidar.begin_wait("the device's answers on connect");
         let result = lidar.handshake();
@@ -334,14 +337,19 @@ impl Rplidar {
         let reconnects = now.reconnects - w.stats.reconnects;
         let drop_outs = self.drop_outs - w.drop_outs;
         // The likeliest cause first, from what the counters saw.
+        let silent_s = self
+            .last_bytes
+            .map_or(f64::INFINITY, |t| t.elapsed().as_secs_f64());
         let cause = if drop_outs > 0 {
-            "the device kept going away"
+            "the device kept going away".to_string()
         } else if samples == 0 && skipped > 0 {
-            "only undecodable bytes came (junk, or another baud rate)"
+            "only undecodable bytes came (junk, or another baud rate)".to_string()
         } else if samples == 0 {
-            "the device sent no samples"
+            "the device sent no samples".to_string()
+        } else if silent_s > 0.5 {
+            format!("the device fell silent {silent_s:.1} s ago (it hung up, or stalled)")
         } else {
-            "samples came but no revolution completed (bytes lost on the line?)"
+            "samples came but no revolution completed (bytes lost on the line?)".to_string()
         };
         Some(DriverError::GaveUp {
             port: self.config.port.clone(),
@@ -405,6 +413,7 @@ impl Rplidar {
                 source: std::io::Error::new(ErrorKind::UnexpectedEof, "read returned 0 bytes"),
             }),
             Ok(n) => {
+                self.last_bytes = Some(Instant::now());
                 let arrival = now_s();
                 self.record(&buf[..n]);
                 self.decoder
