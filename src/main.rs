@@ -670,10 +670,7 @@ fn main() -> ExitCode {
                 return ExitCode::SUCCESS;
             }
             // Each cause once, though many errors embed their source's text and return it too.
-            eprintln!(
-                "error: {}",
-                lidarcam::error_chain::render_chain(e.as_ref())
-            );
+            eprintln!("error: {}", lidarcam::error_chain::render_chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }

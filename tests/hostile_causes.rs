@@ -97,7 +97,16 @@ fn max_frames_zero_is_no_frames_requested() {
 }
 
 fn map_args<'a>(rig: &'a Path, log: &'a str, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut args = vec!["map", "--rig", s(rig), "--log", log, "--out", s(out), "--json"];
+    let mut args = vec![
+        "map",
+        "--rig",
+        s(rig),
+        "--log",
+        log,
+        "--out",
+        s(out),
+        "--json",
+    ];
     args.extend_from_slice(extra);
     args
 }
@@ -113,7 +122,10 @@ fn max_frames_n_maps_at_most_n_frames() {
         assert!(ok, "{err}");
         let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
         let frames = v["frames"].as_u64().unwrap() as usize;
-        assert!(frames >= 1 && frames <= n, "--max-frames {n}: {frames} frames");
+        assert!(
+            frames >= 1 && frames <= n,
+            "--max-frames {n}: {frames} frames"
+        );
     }
 }
 
@@ -250,7 +262,10 @@ fn the_time_window_counts_from_the_first_point_and_clouds_without_intensity_are_
     let (ok, own, err) = calibrate(&rig, &cloud_path, &image, &["--window", "0.5"]);
     assert!(ok, "{err}");
     let (ok, shifted, err) = calibrate(&rig, &epoch_path, &image, &["--window", "0.5"]);
-    assert!(ok, "a window from the first point keeps half the shot: {err}");
+    assert!(
+        ok,
+        "a window from the first point keeps half the shot: {err}"
+    );
     let points = |out: &str| {
         let v: serde_json::Value = serde_json::from_str(out).unwrap();
         v["shots"][0]["board_points"].as_u64().unwrap()

@@ -138,7 +138,9 @@ fn lidar_scan_gives_up_on_a_device_that_keeps_hanging_up() {
         r.stderr
     );
     // A hang-up leaves the port either gone (noticed as a drop-out) or silent.
-    if r.stderr.contains("gave up waiting for a complete revolution") {
+    if r.stderr
+        .contains("gave up waiting for a complete revolution")
+    {
         assert!(
             r.stderr.contains("kept going away") || r.stderr.contains("fell silent"),
             "{}",
@@ -162,13 +164,21 @@ fn a_healthy_lidar_scan_is_complete_within_its_timeout() {
 #[test]
 fn kobuki_odom_gives_up_on_a_base_gone_for_good_with_the_poses_it_has() {
     let _exclusive = crate::common::cpu_exclusive();
-    let emu = kobuki_emulator::spawn(KobukiEmulatorConfig::new(link_path("hostile-kobuki")))
-        .unwrap();
+    let emu =
+        kobuki_emulator::spawn(KobukiEmulatorConfig::new(link_path("hostile-kobuki"))).unwrap();
     let port = emu.link().to_str().unwrap().to_string();
     // 100000 poses would take half an hour: the base goes away for good first.
     let mut child = Command::new(env!("CARGO_BIN_EXE_lidarcam"))
         .args([
-            "kobuki", "odom", "--port", &port, "--count", "100000", "--timeout", "2", "--json",
+            "kobuki",
+            "odom",
+            "--port",
+            &port,
+            "--count",
+            "100000",
+            "--timeout",
+            "2",
+            "--json",
         ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -180,7 +190,10 @@ fn kobuki_odom_gives_up_on_a_base_gone_for_good_with_the_poses_it_has() {
     while child.try_wait().unwrap().is_none() {
         if gone.elapsed() > Duration::from_secs_f64(2.0 + SLACK_S + 30.0) {
             child.kill().ok();
-            panic!("kobuki odom still waiting {:.0} s after the base went away", gone.elapsed().as_secs_f64());
+            panic!(
+                "kobuki odom still waiting {:.0} s after the base went away",
+                gone.elapsed().as_secs_f64()
+            );
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -190,7 +203,10 @@ fn kobuki_odom_gives_up_on_a_base_gone_for_good_with_the_poses_it_has() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
     );
-    assert!(seconds < 2.0 + SLACK_S, "{seconds:.1} s after the base went away: {stderr}");
+    assert!(
+        seconds < 2.0 + SLACK_S,
+        "{seconds:.1} s after the base went away: {stderr}"
+    );
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stderr.contains("gave up"), "{stderr}");
@@ -208,7 +224,14 @@ fn kobuki_odom_gives_up_on_a_silent_port() {
     // An RPLiDAR emulator answers nothing a Kobuki driver understands and sends no frames.
     let (_emu, port) = lidar_emulator("hostile-not-a-kobuki", Faults::default());
     let r = run(&[
-        "kobuki", "odom", "--port", &port, "--count", "5", "--timeout", "2",
+        "kobuki",
+        "odom",
+        "--port",
+        &port,
+        "--count",
+        "5",
+        "--timeout",
+        "2",
     ]);
     assert_eq!(r.status, Some(1), "{}", r.stderr);
     assert!(r.seconds < 2.0 + SLACK_S, "{:.1} s", r.seconds);
@@ -260,7 +283,11 @@ fn a_scan_wrapping_the_circle_many_times_is_processed_in_linear_time() {
     let board = lidarcam::rig::default_rig().vboard.unwrap();
     let scan = wrapped_scan(&board);
     let start = Instant::now();
-    let result = detect_in_scans(&[scan.clone(), scan], &board, &ScanDetectorConfig::default());
+    let result = detect_in_scans(
+        &[scan.clone(), scan],
+        &board,
+        &ScanDetectorConfig::default(),
+    );
     let took = start.elapsed();
     // A circle of constant range holds no V: nothing is found, and quickly.
     assert!(result.is_err());

@@ -338,7 +338,9 @@ pub fn run_calibrate_checkerboard(
                 return Err(anyhow!(
                     "shot {k} ({}): time window empty: --window {w} s from the first point's time ({}) keeps none of its {points} points",
                     names(),
-                    first.map_or("none: every point's time is NaN".into(), |t| format!("{t} s"))
+                    first.map_or("none: every point's time is NaN".into(), |t| format!(
+                        "{t} s"
+                    ))
                 ));
             }
         }

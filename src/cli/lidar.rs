@@ -298,10 +298,8 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                 );
             }
             if let Some(e) = gave_up {
-                return Err(anyhow::Error::new(e).context(format!(
-                    "{} of {count} revolution(s) read",
-                    scans.len()
-                )));
+                return Err(anyhow::Error::new(e)
+                    .context(format!("{} of {count} revolution(s) read", scans.len())));
             }
         }
         LidarCommand::Decode { input, json } => {

@@ -81,8 +81,7 @@ pub fn map_log(
             .with_context(|| format!("reading the log stream {}", log.display()))?,
         )
     } else {
-        let meta =
-            std::fs::metadata(log).with_context(|| format!("reading {}", log.display()))?;
+        let meta = std::fs::metadata(log).with_context(|| format!("reading {}", log.display()))?;
         anyhow::ensure!(
             meta.is_file() || meta.is_dir(),
             "{}: not a regular file, a directory or a pipe; give the log's path",

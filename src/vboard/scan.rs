@@ -533,7 +533,10 @@ mod tests {
             let (k, cost) = best_split(&seg, 3).unwrap();
             let (k_ref, cost_ref) = best_split_by_fits(&seg, 3).unwrap();
             assert_eq!(k, k_ref, "trial {trial}");
-            assert!((cost - cost_ref).abs() <= 1e-9 * cost_ref.max(1e-12), "trial {trial}");
+            assert!(
+                (cost - cost_ref).abs() <= 1e-9 * cost_ref.max(1e-12),
+                "trial {trial}"
+            );
         }
         // Coincident points: neither way finds a line.
         let same: Vec<ScanPoint> = (0..8).map(|i| point(i, 1.0, 1.0)).collect();
