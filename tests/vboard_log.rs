@@ -245,3 +245,161 @@ fn calibrate_vboard_log_input_errors_are_clear() {
     assert!(!ok && err.contains("cannot be used with"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// How far the log path's held-out RMS may be from the session path's on the same scans per
+/// pose (a fraction): the two differ by their noise draws only (6 poses).
+const HELDOUT_TOLERANCE: f64 = 0.3;
+/// How far the log path's error against the true projection may exceed the session path's on
+/// the same scans per pose (a factor, plus 0.1 px).
+const TRUTH_FACTOR: f64 = 1.6;
+
+/// Stamps (first and last ray) of every scan of `topic` in `log`.
+fn scan_spans(log: &Path, topic: &str) -> Vec<(f64, f64)> {
+    let reader = LogReader::open(log).unwrap();
+    let mut spans = Vec::new();
+    for m in reader {
+        if m.topic == topic {
+            let s = lidarcam::log::reader::decode_scan(&m).unwrap().unwrap();
+            let last = s.stamp + s.time_increment * (s.ranges.len() - 1) as f64;
+            spans.push((s.stamp.min(last), s.stamp.max(last)));
+        }
+    }
+    spans
+}
+
+/// Copies the session in `from` to `to`, keeping of each pose's scans of each LiDAR the first
+/// `keep[(pose, lidar)]`.
+fn cut_session(from: &Path, to: &Path, keep: &[(usize, String, usize)]) {
+    let _ = std::fs::remove_dir_all(to);
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            std::fs::create_dir_all(&target).unwrap();
+            for f in std::fs::read_dir(entry.path()).unwrap() {
+                let f = f.unwrap();
+                std::fs::copy(f.path(), target.join(f.file_name())).unwrap();
+            }
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+    for (pose, lidar, k) in keep {
+        let path = to.join(format!("pose_{pose:03}/{lidar}.json"));
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        v["scans"].as_array_mut().unwrap().truncate(*k);
+        std::fs::write(&path, v.to_string()).unwrap();
+    }
+}
+
+/// The log path against the session path on the same seed (the same robot and board poses):
+/// the log takes every scan that lies wholly inside a true still period (less the settling
+/// board's last millimetres), and with the session cut to the same scans per pose the two give
+/// the same figures within the scatter of the noise.
+#[test]
+fn log_path_matches_the_session_path_on_the_same_scans() {
+    let _cpu = cpu_exclusive();
+    let dir = std::env::temp_dir().join(format!("lidarcam-vboard-log-vs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rig = rig_path();
+    let rig = rig.to_str().unwrap();
+    let log = dir.join("board.mcap");
+    let session = dir.join("session");
+    let poses = 6;
+    let (ok, _, err) = lidarcam(&[
+        "sim",
+        "vboard",
+        "--rig",
+        rig,
+        "--poses",
+        &poses.to_string(),
+        "--seed",
+        "2",
+        "--fps",
+        "3",
+        "--out",
+        session.to_str().unwrap(),
+        "--log",
+        log.to_str().unwrap(),
+    ]);
+    assert!(ok, "sim vboard --out --log failed: {err}");
+    let truth = log_truth(&log);
+    let calibrate = |args: &[&str], out: &str| {
+        let out_path = dir.join(out).join("rig.toml");
+        let mut all = vec!["calibrate", "vboard", "--rig", rig, "--json", "--out"];
+        all.push(out_path.to_str().unwrap());
+        all.extend_from_slice(args);
+        let (ok, stdout, err) = lidarcam(&all);
+        assert!(ok, "calibrate vboard {args:?} failed: {err}\n{stdout}");
+        json_of(&stdout)
+    };
+    let from_log = calibrate(&["--log", log.to_str().unwrap()], "from-log");
+
+    // Every scan wholly inside a true still period is taken, but for those of the board's
+    // last millimetres of settling (at most two a pose at each end), and none from outside.
+    let mut keep = Vec::new();
+    for iv in from_log["intervals"].as_array().unwrap() {
+        let Some(pose) = iv["pose"].as_u64() else {
+            continue;
+        };
+        let k = iv["truth_pose"].as_u64().unwrap() as usize;
+        assert_eq!(pose as usize, k);
+        let still = &truth.still[k];
+        for s in iv["scans"].as_array().unwrap() {
+            let lidar = s["lidar"].as_str().unwrap();
+            let inside = scan_spans(&log, &format!("/{lidar}/scan"))
+                .iter()
+                .filter(|(a, b)| *a >= still.start_s && *b <= still.end_s)
+                .count();
+            let taken = s["taken"].as_u64().unwrap() as usize;
+            // The settled trim may keep a scan or two of the board's last 2 mm of settling.
+            assert!(
+                taken + 2 >= inside && taken <= inside + 3,
+                "pose {k} {lidar}: {taken} scans taken, {inside} lie inside the still period"
+            );
+            keep.push((k, lidar.to_string(), taken));
+        }
+    }
+    assert_eq!(keep.len(), 2 * poses);
+
+    let from_session = calibrate(&["--data", session.to_str().unwrap()], "from-session");
+    let cut = dir.join("cut");
+    cut_session(&session, &cut, &keep);
+    let from_cut = calibrate(&["--data", cut.to_str().unwrap()], "from-cut");
+    for ((l, s), c) in from_log["lidars"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(from_session["lidars"].as_array().unwrap())
+        .zip(from_cut["lidars"].as_array().unwrap())
+    {
+        let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+        eprintln!(
+            "{}: held-out {:.3} / {:.3} / {:.3} px, truth {:.3} / {:.3} / {:.3} px (log / session cut / session)",
+            l["name"],
+            f(l, "heldout_rms_px"),
+            f(c, "heldout_rms_px"),
+            f(s, "heldout_rms_px"),
+            f(l, "heldout_truth_rms_px"),
+            f(c, "heldout_truth_rms_px"),
+            f(s, "heldout_truth_rms_px"),
+        );
+        // The same scan count gives the same held-out RMS (it is set by the scan noise).
+        let (hl, hc) = (f(l, "heldout_rms_px"), f(c, "heldout_rms_px"));
+        assert!(
+            (hl / hc - 1.0).abs() < HELDOUT_TOLERANCE,
+            "{}: held-out RMS {hl:.3} px from the log, {hc:.3} px from the session cut to its scans",
+            l["name"]
+        );
+        let (tl, tc) = (f(l, "heldout_truth_rms_px"), f(c, "heldout_truth_rms_px"));
+        assert!(
+            tl < TRUTH_FACTOR * tc + 0.1,
+            "{}: {tl:.3} px from the true projection from the log, {tc:.3} px from the session cut to its scans",
+            l["name"]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Point2, Vector2};
 use serde::Serialize;
 
-use crate::geometry::median;
+use crate::geometry::{Line2, median};
 use crate::lidar2d::LaserScan;
 use crate::log::mcap_log::{LogError, LogMessage};
 use crate::log::msgs::{CompressedImageMsg, ImageMsg};
@@ -54,8 +54,13 @@ pub struct LogPosesConfig {
     pub direction_tolerance_deg: f64,
     /// Longest run of scans without the V found inside a still stretch, seconds. Default 0.8.
     pub max_gap_s: f64,
-    /// Scans within this of an interval's ends are not taken, seconds. Default 0.2.
+    /// Scans within this of an interval's ends are not taken, seconds. Default 0: the
+    /// settled trim (`settled_tolerance_m`) already ends the interval where the board stands.
     pub edge_margin_s: f64,
+    /// Largest mean offset of a scan's wing points from the wing's line through the middle of
+    /// the stretch for the board to count as settled, metres (or four times the scatter of
+    /// those offsets, if larger). Default 0.002.
+    pub settled_tolerance_m: f64,
 }
 
 impl Default for LogPosesConfig {
@@ -66,7 +71,8 @@ impl Default for LogPosesConfig {
             apex_tolerance_m: 0.025,
             direction_tolerance_deg: 8.0,
             max_gap_s: 0.8,
-            edge_margin_s: 0.2,
+            edge_margin_s: 0.0,
+            settled_tolerance_m: 0.002,
         }
     }
 }
@@ -207,11 +213,15 @@ struct ScanV {
     directions: [Vector2<f64>; 2],
 }
 
+/// The points of each wing one scan saw (the single-scan detection's inliers).
+type WingPoints = [Vec<Point2<f64>>; 2];
+
 struct TrackedScan {
     scan: LaserScan,
     /// Times of its first and last rays.
     span: (f64, f64),
     v: Option<ScanV>,
+    wings: Option<WingPoints>,
 }
 
 fn ray_span(scan: &LaserScan) -> (f64, f64) {
@@ -219,17 +229,20 @@ fn ray_span(scan: &LaserScan) -> (f64, f64) {
     (scan.stamp.min(last), scan.stamp.max(last))
 }
 
-fn single_scan_v(scan: &LaserScan, board: &VBoard) -> Option<ScanV> {
+fn single_scan_v(scan: &LaserScan, board: &VBoard) -> Option<(ScanV, WingPoints)> {
     let cfg = ScanDetectorConfig {
         min_scans: 1,
         ..ScanDetectorConfig::default()
     };
     let d = detect_in_scans(std::slice::from_ref(scan), board, &cfg).ok()?;
     let dir = |w: usize| (d.ends[w] - d.apex).try_normalize(1e-9);
-    Some(ScanV {
-        apex: d.apex,
-        directions: [dir(0)?, dir(1)?],
-    })
+    Some((
+        ScanV {
+            apex: d.apex,
+            directions: [dir(0)?, dir(1)?],
+        },
+        d.wing_points,
+    ))
 }
 
 /// The component-wise median of the Vs of `members`: robust to a scan or two that are off.
@@ -298,10 +311,69 @@ fn steady_spans(track: &[TrackedScan], cfg: &LogPosesConfig) -> Vec<(f64, f64)> 
             b -= 1;
         }
         if b - a >= 3 {
+            let (a, b) =
+                settled(track, &members[a..b], cfg).map_or((a, b), |(fa, fb)| (a + fa, a + fb));
             spans.push((track[members[a]].span.0, track[members[b - 1]].span.1));
         }
     }
     spans
+}
+
+/// The scans of a still stretch (indices into `members`, `start..end`) where the board has
+/// settled: each wing's points lie on the wing's line through the middle half of the stretch.
+///
+/// A single scan's apex scatters by about 5 mm, too much to tell the last millimetres of the
+/// board being set down; but the mean offset of a scan's 20-60 points on a wing from a line is
+/// good to well under a millimetre, and any move of the board shifts at least one wing's line
+/// (the wings are not parallel). So the stretch is trimmed at both ends while a scan's wing
+/// lies farther off its line than `settled_tolerance_m` or four times the scatter of the
+/// middle half's offsets, whichever is larger. `None` when the middle half is too small to
+/// fit the lines.
+fn settled(
+    track: &[TrackedScan],
+    members: &[usize],
+    cfg: &LogPosesConfig,
+) -> Option<(usize, usize)> {
+    let n = members.len();
+    let core = &members[n / 4..n - n / 4];
+    let wings = |i: usize| track[i].wings.as_ref();
+    let mut lines = Vec::with_capacity(2);
+    for w in 0..2 {
+        let pooled: Vec<Point2<f64>> = core
+            .iter()
+            .filter_map(|&i| wings(i))
+            .flat_map(|ws| ws[w].iter().copied())
+            .collect();
+        lines.push(Line2::fit(&pooled)?.0);
+    }
+    // Per scan, the mean signed offset of each wing's points from its line.
+    let offset = |i: usize, w: usize| -> Option<f64> {
+        let pts = &wings(i)?[w];
+        (!pts.is_empty()).then(|| {
+            pts.iter().map(|p| lines[w].signed_distance(p)).sum::<f64>() / pts.len() as f64
+        })
+    };
+    let mut tolerance = [cfg.settled_tolerance_m; 2];
+    let mut centre = [0.0; 2];
+    for w in 0..2 {
+        let core_offsets: Vec<f64> = core.iter().filter_map(|&i| offset(i, w)).collect();
+        centre[w] = median(&core_offsets)?;
+        let deviations: Vec<f64> = core_offsets.iter().map(|o| (o - centre[w]).abs()).collect();
+        // 1.4826 MAD: the standard deviation of normal scatter, robust to a stray scan.
+        let sigma = 1.4826 * median(&deviations)?;
+        tolerance[w] = tolerance[w].max(4.0 * sigma);
+    }
+    let settled_at = |i: usize| {
+        (0..2).all(|w| offset(i, w).is_some_and(|o| (o - centre[w]).abs() <= tolerance[w]))
+    };
+    let (mut a, mut b) = (0, n);
+    while a < b && !settled_at(members[a]) {
+        a += 1;
+    }
+    while b > a && !settled_at(members[b - 1]) {
+        b -= 1;
+    }
+    (b - a >= 3).then_some((a, b))
 }
 
 /// Variance of the Laplacian of the grey image, smoothed first by a Gaussian of 1 px so that
@@ -381,11 +453,15 @@ pub fn poses_from_log(
         }
         if let Some(l) = scan_topics.iter().position(|t| *t == m.topic) {
             match decode_scan(&m) {
-                Some(Ok(scan)) => tracks[l].push(TrackedScan {
-                    span: ray_span(&scan),
-                    v: single_scan_v(&scan, board),
-                    scan,
-                }),
+                Some(Ok(scan)) => {
+                    let found = single_scan_v(&scan, board);
+                    tracks[l].push(TrackedScan {
+                        span: ray_span(&scan),
+                        v: found.as_ref().map(|f| f.0),
+                        wings: found.map(|f| f.1),
+                        scan,
+                    })
+                }
                 _ => undecodable_scans[l] += 1,
             }
         } else if let Some(image) = decode_image(&m, &cam_topics) {
