@@ -6,11 +6,14 @@
 //!    `apex_tolerance_m` and whose wing directions stay within `direction_tolerance_deg` of
 //!    the stretch's median (scans in which the V is not found are skipped over), trimmed at
 //!    both ends while the end scan is off by more than half the tolerance (the last
-//!    centimetres of the board being set down or picked up).
+//!    centimetres of the board being set down or picked up), then while a scan's wing points
+//!    lie off the wing's line through the middle of the stretch (the last millimetres: see
+//!    `settled`).
 //! 2. A still interval is where every LiDAR's stretches overlap for at least `min_still_s`.
 //! 3. Each interval takes, per LiDAR, up to `scans_per_pose` of its scans nearest the
-//!    interval's middle (wholly inside it, `edge_margin_s` from its ends; also those in which
-//!    the V was not found on its own, as a session pose takes every scan), and its sharpest
+//!    interval's middle (wholly inside it, `edge_margin_s` from its ends, default none; also
+//!    those in which the V was not found on its own, as a session pose takes every scan), and
+//!    its sharpest
 //!    camera frame (from the middle half of the interval): the one with the largest variance
 //!    of the Laplacian of its grey image (frames that see the board move are
 //!    blurred, so they lose; frames of a still board differ only by noise).
