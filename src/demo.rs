@@ -55,7 +55,7 @@ fn ensure_parent(path: &Path) -> Result<(), OutputError> {
 
 fn write(path: &Path, text: &str) -> Result<(), OutputError> {
     ensure_parent(path)?;
-    std::fs::write(path, text).map_err(|source| OutputError::Write {
+    crate::output_file::write_atomic(path, text).map_err(|source| OutputError::Write {
         path: path.into(),
         source,
     })
@@ -77,6 +77,28 @@ pub fn calibrate_and_write(
 
 /// Writes what a calibration found (from the session or log `source`): the calibrated rig at
 /// `out_rig`, and beside it the camera_info, the static transforms and one overlay per pose.
+/// Refuses a calibration output ([`write_calibration`]'s files: the rig, the camera_info
+/// files, `static_transforms.sh` and the `overlays` folder beside it) that is, or holds, one of
+/// `inputs`; run before calibrating.
+pub fn refuse_calibration_overlap(
+    inputs: &[&Path],
+    rig: &Rig,
+    out_rig: &Path,
+) -> Result<(), crate::output_file::OverlapError> {
+    use crate::output_file::Output;
+    let dir = out_rig.parent().map(Path::to_path_buf).unwrap_or_default();
+    let mut files = vec![out_rig.to_path_buf(), dir.join("static_transforms.sh")];
+    files.extend(
+        rig.cameras
+            .iter()
+            .map(|c| dir.join(format!("{}_camera_info.yaml", c.name))),
+    );
+    let overlays = dir.join("overlays");
+    let mut outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
+    outputs.push(Output::Dir(&overlays));
+    crate::output_file::refuse_overlap(inputs, &outputs)
+}
+
 pub fn write_calibration(
     report: &VBoardReport,
     poses: &[crate::calib::session::LoadedPose],
@@ -128,7 +150,7 @@ pub fn write_calibration(
             .join("overlays")
             .join(format!("pose_{:03}.png", pose.index));
         ensure_parent(&p)?;
-        img.save(&p).map_err(|source| OutputError::Image {
+        crate::output_file::save_image(&img, &p).map_err(|source| OutputError::Image {
             path: p.clone(),
             source,
         })?;

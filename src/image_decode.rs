@@ -43,6 +43,42 @@ pub enum ImageDecodeError {
     },
     #[error("{0}")]
     BadGeometry(String),
+    #[error(
+        "the image declares {width}x{height} pixels, more than the decoding limit of {limit} pixels (set {MAX_PIXELS_ENV} to raise it)"
+    )]
+    TooLarge { width: u32, height: u32, limit: u64 },
+}
+
+/// The default pixel budget of one decoded image: 64 Mpixel, eight 4K (3840x2160) frames,
+/// checked against the size a header declares before anything is allocated.
+pub const DEFAULT_MAX_PIXELS: u64 = 64_000_000;
+
+/// The environment variable that sets the pixel budget (a number of pixels).
+pub const MAX_PIXELS_ENV: &str = "LIDARCAM_MAX_IMAGE_PIXELS";
+
+/// Image files larger than this are not read (a file of 64 Mpixel PNG or JPEG is far smaller).
+pub const MAX_IMAGE_FILE_BYTES: u64 = 256 << 20;
+
+/// The pixel budget: [`MAX_PIXELS_ENV`] if set to a positive number, else
+/// [`DEFAULT_MAX_PIXELS`].
+pub fn max_pixels() -> u64 {
+    std::env::var(MAX_PIXELS_ENV)
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or(DEFAULT_MAX_PIXELS)
+}
+
+fn check_pixels(width: u32, height: u32) -> Result<(), ImageDecodeError> {
+    let limit = max_pixels();
+    if u64::from(width) * u64::from(height) > limit {
+        return Err(ImageDecodeError::TooLarge {
+            width,
+            height,
+            limit,
+        });
+    }
+    Ok(())
 }
 
 /// The raw encodings [`decode_raw`] reads.
@@ -59,6 +95,7 @@ impl ImageDecodeError {
             ImageDecodeError::Corrupt { .. } => "corrupt_png",
             ImageDecodeError::ShortData { .. } => "short_data",
             ImageDecodeError::BadGeometry(_) => "bad_geometry",
+            ImageDecodeError::TooLarge { .. } => "too_large",
         }
     }
 }
@@ -141,15 +178,29 @@ pub fn decode_bytes(data: &[u8]) -> Result<DynamicImage, ImageDecodeError> {
     decode_codec(codec, data)
 }
 
+/// Decodes after checking the size the header declares against the pixel budget, so a small
+/// file declaring 20000x20000 costs nothing; the decoder's own allocation limit (`Limits`)
+/// backs the check up.
 fn decode_codec(codec: Codec, data: &[u8]) -> Result<DynamicImage, ImageDecodeError> {
-    image::load_from_memory_with_format(data, codec.format()).map_err(|e| corrupt(codec, e))
+    let (w, h) = ImageReader::with_format(Cursor::new(data), codec.format())
+        .into_dimensions()
+        .map_err(|e| corrupt(codec, e))?;
+    check_pixels(w, h)?;
+    let mut reader = ImageReader::with_format(Cursor::new(data), codec.format());
+    let mut limits = image::Limits::default();
+    // 8 bytes a pixel: RGBA with 16-bit channels, the widest PNG.
+    limits.max_alloc = Some(max_pixels().saturating_mul(8));
+    reader.limits(limits);
+    reader.decode().map_err(|e| corrupt(codec, e))
 }
 
 /// Reads and decodes an image file (JPEG or PNG, whatever its extension says).
 pub fn read_image_file(path: &Path) -> Result<DynamicImage, ImageFileError> {
-    let data = std::fs::read(path).map_err(|error| ImageFileError::Read {
-        path: path.to_path_buf(),
-        error,
+    let data = crate::input_file::read_bounded(path, MAX_IMAGE_FILE_BYTES).map_err(|error| {
+        ImageFileError::Read {
+            path: path.to_path_buf(),
+            error,
+        }
     })?;
     codec_of(&data, "the file")
         .and_then(|c| decode_codec(c, &data))
@@ -187,9 +238,11 @@ fn claimed_codec(format: &str) -> Result<Option<Codec>, ImageDecodeError> {
 /// bytes, the headers); returns its width and height.
 pub fn check_compressed(format: &str, data: &[u8]) -> Result<(u32, u32), ImageDecodeError> {
     let codec = compressed_codec(format, data)?;
-    ImageReader::with_format(Cursor::new(data), codec.format())
+    let (w, h) = ImageReader::with_format(Cursor::new(data), codec.format())
         .into_dimensions()
-        .map_err(|e| corrupt(codec, e))
+        .map_err(|e| corrupt(codec, e))?;
+    check_pixels(w, h)?;
+    Ok((w, h))
 }
 
 fn compressed_codec(format: &str, data: &[u8]) -> Result<Codec, ImageDecodeError> {
@@ -296,6 +349,7 @@ fn raw_layout(img: &RawImage<'_>) -> Result<Raw, ImageDecodeError> {
             img.encoding, img.width, img.height
         )));
     }
+    check_pixels(img.width, img.height)?;
     if matches!(raw, Raw::Yuv422(_)) && w % 2 == 1 {
         return Err(ImageDecodeError::BadGeometry(format!(
             "a {} image holds pixels in pairs, its width {w} is odd",

@@ -156,10 +156,25 @@ pub struct LaserScan {
     pub time_increment: f64,
     pub range_min: f64,
     pub range_max: f64,
-    /// Ranges in metres.
+    /// Ranges in metres. In JSON, `null` is a ray with no return (read as +inf): JSON has no
+    /// inf or NaN, so serde_json writes them as `null`, as `lidar scan --json` does.
+    #[serde(deserialize_with = "floats_or_null")]
     pub ranges: Vec<f32>,
-    /// Return strength (RPLiDAR quality), same length as `ranges`.
+    /// Return strength (RPLiDAR quality), same length as `ranges` (`null` read as 0).
+    #[serde(deserialize_with = "floats_or_null_zero")]
     pub intensities: Vec<f32>,
+}
+
+/// `ranges`: numbers, `null` for no return (+inf, outside every `[range_min, range_max]`).
+fn floats_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+    let v: Vec<Option<f32>> = serde::Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(f32::INFINITY)).collect())
+}
+
+/// `intensities`: numbers, `null` (no return) read as 0.
+fn floats_or_null_zero<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+    let v: Vec<Option<f32>> = serde::Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(0.0)).collect())
 }
 
 /// One valid return of a scan, in the LiDAR frame.

@@ -508,6 +508,10 @@ fn run() -> Result<()> {
                     json,
                 },
         } => {
+            lidarcam::output_file::refuse_overlap(
+                &[&rig],
+                &[lidarcam::output_file::Output::File(&out)],
+            )?;
             let rig_file = Rig::load(&rig)?;
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail!("--seconds must be in (0, 3600], got {seconds}");
@@ -559,6 +563,14 @@ fn run() -> Result<()> {
                     json,
                 },
         } => {
+            {
+                use lidarcam::output_file::Output;
+                let mut outputs = Vec::new();
+                outputs.extend(out.as_deref().map(Output::Dir));
+                outputs.extend(log.as_deref().map(Output::File));
+                outputs.extend(as_built_rig.as_deref().map(Output::File));
+                lidarcam::output_file::refuse_overlap(&[&rig], &outputs)?;
+            }
             let rig_file = Rig::load(&rig)?;
             let mut cfg = VBoardSessionConfig::new(poses, seed);
             cfg.scans_per_pose = scans;
@@ -621,8 +633,13 @@ fn run() -> Result<()> {
                 );
             };
             let rig_file = Rig::load(&rig)?;
-            let session = Session::open(&data)?;
             let out = out.unwrap_or_else(|| data.join("calibrated-rig.toml"));
+            // Before any work: no output may be (or hold) the rig or a file of the session.
+            let session_files = lidarcam::output_file::files_under(&data, 100_000);
+            let mut inputs: Vec<&std::path::Path> = vec![&rig];
+            inputs.extend(session_files.iter().map(PathBuf::as_path));
+            lidarcam::demo::refuse_calibration_overlap(&inputs, &rig_file, &out)?;
+            let session = Session::open(&data)?;
             let (report, files) = calibrate_and_write(&session, &rig_file, &rig, &out)
                 .map_err(|e| anyhow::anyhow!(e))?;
             if json {

@@ -416,7 +416,7 @@ impl Rig {
             .collect::<String>()
             + "\n"
             + &body;
-        std::fs::write(path, text).map_err(|source| RigError::Write {
+        crate::output_file::write_atomic(path, text).map_err(|source| RigError::Write {
             path: path.into(),
             source,
         })

@@ -194,7 +194,7 @@ impl Draft {
                 path: out.to_path_buf(),
             });
         }
-        std::fs::write(out, text).map_err(|source| DraftError::Write {
+        crate::output_file::write_atomic(out, text).map_err(|source| DraftError::Write {
             path: out.to_path_buf(),
             source,
         })

@@ -28,6 +28,16 @@ const FORMAT: &str = "lidarcam-vboard-session";
 /// Errors reading or writing a session; each names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
+    /// A pose whose image or scans cannot be read: the calibration skips it (one bad view
+    /// costs one view). The message holds the cause (not also a `source`, which would print
+    /// it twice).
+    #[error("pose {pose}: {error}")]
+    PoseUnreadable {
+        pose: usize,
+        /// The pose's image, when it is the image that cannot be read.
+        image: Option<PathBuf>,
+        error: Box<SessionError>,
+    },
     #[error("cannot read {path}")]
     Read {
         path: PathBuf,
@@ -185,7 +195,7 @@ fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), SessionError> {
             source,
         })?;
     }
-    std::fs::write(path, bytes).map_err(|source| SessionError::Write {
+    crate::output_file::write_atomic(path, bytes).map_err(|source| SessionError::Write {
         path: path.into(),
         source,
     })
@@ -247,18 +257,38 @@ impl Session {
         })
     }
 
-    /// Loads the image and scans of the `i`-th pose of the manifest.
+    /// Loads the image and scans of the `i`-th pose of the manifest. Any failure is a
+    /// [`SessionError::PoseUnreadable`] naming the pose (and the image when it is the cause).
     pub fn load_pose(&self, i: usize) -> Result<PoseData, SessionError> {
         let files = &self.manifest.poses[i];
         let image_path = self.dir.join(&files.image);
-        let bytes = std::fs::read(&image_path).map_err(|source| SessionError::Read {
-            path: image_path.clone(),
-            source,
+        let unreadable = |image: Option<&Path>, error| SessionError::PoseUnreadable {
+            pose: files.index,
+            image: image.map(Path::to_path_buf),
+            error: Box::new(error),
+        };
+        let bytes = crate::input_file::read_bounded(
+            &image_path,
+            crate::image_decode::MAX_IMAGE_FILE_BYTES,
+        )
+        .map_err(|source| {
+            unreadable(
+                Some(&image_path),
+                SessionError::Read {
+                    path: image_path.clone(),
+                    source,
+                },
+            )
         })?;
         let image = crate::image_decode::decode_bytes(&bytes)
-            .map_err(|source| SessionError::Image {
-                path: image_path,
-                source,
+            .map_err(|source| {
+                unreadable(
+                    Some(&image_path),
+                    SessionError::Image {
+                        path: image_path.clone(),
+                        source,
+                    },
+                )
             })?
             .into_rgb8();
         let mut scans = BTreeMap::new();
@@ -266,12 +296,18 @@ impl Session {
             let rel = files
                 .scans
                 .get(lidar)
-                .ok_or_else(|| SessionError::MissingLidar {
-                    path: self.dir.join(MANIFEST),
-                    pose: files.index,
-                    lidar: lidar.clone(),
+                .ok_or_else(|| {
+                    unreadable(
+                        None,
+                        SessionError::MissingLidar {
+                            path: self.dir.join(MANIFEST),
+                            pose: files.index,
+                            lidar: lidar.clone(),
+                        },
+                    )
                 })?;
-            scans.insert(lidar.clone(), read_scans(&self.dir.join(rel))?);
+            let list = read_scans(&self.dir.join(rel)).map_err(|e| unreadable(None, e))?;
+            scans.insert(lidar.clone(), list);
         }
         Ok(PoseData {
             index: files.index,
@@ -305,8 +341,7 @@ impl Session {
                     source,
                 })?;
             }
-            pose.image
-                .save(&image_path)
+            crate::output_file::save_image(&pose.image, &image_path)
                 .map_err(|source| SessionError::ImageWrite {
                     path: image_path,
                     source,

@@ -17,3 +17,5 @@ mod logs;
 mod map;
 mod rig;
 mod vboard_log;
+mod hostile_memory;
+mod hostile_outputs;

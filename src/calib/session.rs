@@ -29,6 +29,15 @@ pub enum SessionCalibrationError {
     NoBoard,
     #[error(transparent)]
     Calib(#[from] CalibError),
+    #[error(
+        "only {usable} usable poses, at least {needed} are needed ({} of {total} skipped):\n{details}", total - usable
+    )]
+    TooFewPoses {
+        usable: usize,
+        total: usize,
+        needed: usize,
+        details: String,
+    },
     #[error("{lidars} of the session's LiDARs could not be calibrated:\n{details}")]
     Failed { lidars: usize, details: String },
 }
@@ -39,6 +48,9 @@ pub struct SkippedPose {
     pub pose: usize,
     /// The sensor in which the board was not found (a LiDAR or the camera).
     pub sensor: String,
+    /// The image that could not be read or has the wrong size, when that is why.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image: Option<std::path::PathBuf>,
     pub reason: String,
 }
 
@@ -152,8 +164,42 @@ pub fn calibrate_poses(
     let mut scans_by_lidar: Vec<Vec<(usize, crate::vboard::scan::ScanBoardDetection)>> =
         vec![Vec::new(); lidar_names.len()];
     let mut loaded = Vec::new();
+    // One bad view costs one view: a pose that cannot be read, or whose image is not the
+    // camera's size, is skipped and named; the calibration goes on if enough remain.
+    let mut unusable = 0usize;
     for i in 0..count {
-        let pose = load(i)?;
+        let pose = match load(i) {
+            Ok(p) => p,
+            Err(SessionError::PoseUnreadable { pose, image, error }) => {
+                unusable += 1;
+                skipped.push(SkippedPose {
+                    pose,
+                    sensor: if image.is_some() {
+                        camera_name.to_string()
+                    } else {
+                        "scans".to_string()
+                    },
+                    image,
+                    reason: error.to_string(),
+                });
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let (w, h) = pose.image.dimensions();
+        if (w, h) != (cam_spec.width, cam_spec.height) {
+            unusable += 1;
+            skipped.push(SkippedPose {
+                pose: pose.index,
+                sensor: camera_name.to_string(),
+                image: None,
+                reason: format!(
+                    "the image is {w}x{h} but camera `{camera_name}` in the rig is {}x{}",
+                    cam_spec.width, cam_spec.height
+                ),
+            });
+            continue;
+        }
         match detect_in_image(
             &pose.image,
             board,
@@ -164,6 +210,7 @@ pub fn calibrate_poses(
             Err(e) => skipped.push(SkippedPose {
                 pose: pose.index,
                 sensor: camera_name.to_string(),
+                image: None,
                 reason: e.to_string(),
             }),
         }
@@ -175,6 +222,7 @@ pub fn calibrate_poses(
                 Err(e) => skipped.push(SkippedPose {
                     pose: pose.index,
                     sensor: name.clone(),
+                    image: None,
                     reason: e.to_string(),
                 }),
             }
@@ -194,6 +242,19 @@ pub fn calibrate_poses(
         });
     }
 
+    // (With nothing skipped, too few poses is each LiDAR's own error, below.)
+    if unusable > 0 && count - unusable < cfg.min_poses {
+        return Err(SessionCalibrationError::TooFewPoses {
+            usable: count - unusable,
+            total: count,
+            needed: cfg.min_poses,
+            details: skipped
+                .iter()
+                .map(|s| format!("  pose {}: {}", s.pose, s.reason))
+                .collect::<Vec<_>>()
+                .join("\n"),
+        });
+    }
     let mut lidars = Vec::new();
     let mut failed = Vec::new();
     for (l, name) in lidar_names.iter().enumerate() {
@@ -214,6 +275,7 @@ pub fn calibrate_poses(
                 failed.push(SkippedPose {
                     pose: usize::MAX,
                     sensor: name.clone(),
+                    image: None,
                     reason: e.to_string(),
                 });
                 continue;

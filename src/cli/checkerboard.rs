@@ -117,19 +117,30 @@ pub fn run_calibrate_intrinsics(
     let mut views = Vec::new();
     let mut used = Vec::new();
     let mut skipped = Vec::new();
+    // One bad view costs one view: an image that cannot be read, or is not the size of the
+    // first one read (one camera, one size), is skipped and named.
     for path in &images {
-        let (rgb, gray) = load_gray(path)?;
+        let (rgb, gray) = match load_gray(path) {
+            Ok(x) => x,
+            Err(e) => {
+                skipped.push((path.display().to_string(), format!("{e:#}")));
+                continue;
+            }
+        };
         match size {
             None => size = Some((rgb.width(), rgb.height())),
             Some(s) if s != (rgb.width(), rgb.height()) => {
-                return Err(anyhow!(
-                    "{} is {}x{}, the first image was {}x{}: one camera, one size",
-                    path.display(),
-                    rgb.width(),
-                    rgb.height(),
-                    s.0,
-                    s.1
+                skipped.push((
+                    path.display().to_string(),
+                    format!(
+                        "the image is {}x{}, the first image read was {}x{}: one camera, one size",
+                        rgb.width(),
+                        rgb.height(),
+                        s.0,
+                        s.1
+                    ),
                 ));
+                continue;
             }
             _ => {}
         }
@@ -174,12 +185,26 @@ pub fn run_calibrate_intrinsics(
     for (path, why) in &skipped {
         eprintln!("skipped {path}: {why}");
     }
-    let (w, h) = size.ok_or_else(|| anyhow!("no images given"))?;
+    let skipped_list = || {
+        skipped
+            .iter()
+            .map(|(p, why)| format!("\n  skipped {p}: {why}"))
+            .collect::<String>()
+    };
+    let (w, h) = size.ok_or_else(|| {
+        anyhow!(
+            "none of the {} images could be read{}",
+            images.len(),
+            skipped_list()
+        )
+    })?;
+    // Zhang's method needs three views (see `calibrate_intrinsics`).
     let fit = calibrate_intrinsics(w, h, &views).map_err(|e| {
         anyhow!(
-            "{e} ({} of {} images had a usable board)",
+            "{e} ({} of {} images had a usable board; at least 3 are needed){}",
             views.len(),
-            images.len()
+            images.len(),
+            skipped_list()
         )
     })?;
     let k = fit.intrinsics;
@@ -200,6 +225,7 @@ pub fn run_calibrate_intrinsics(
             "rms_px": fit.rms_px,
             "images_used": fit.views_used,
             "images_skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "why": why})).collect::<Vec<_>>(),
+            "skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "reason": why})).collect::<Vec<_>>(),
             "per_image_rms_px": fit.per_view_rms_px,
             "seconds": seconds,
         });
@@ -300,6 +326,26 @@ pub fn run_calibrate_checkerboard(
             image: i.clone(),
         })
         .collect();
+    // Before any work: no output (the rig, the coloured clouds beside it) may be an input.
+    let out = out.unwrap_or_else(|| {
+        shots[0].clouds[0]
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join("calibrated-rig.toml")
+    });
+    {
+        use lidarcam::output_file::{Output, refuse_overlap};
+        let mut inputs: Vec<&std::path::Path> = vec![&rig_path];
+        for s in &shots {
+            inputs.extend(s.clouds.iter().map(PathBuf::as_path));
+            inputs.push(&s.image);
+        }
+        let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
+        let mut files = vec![out.clone(), out_dir.join("coloured-cloud.ply")];
+        files.extend((0..shots.len()).map(|k| out_dir.join(format!("coloured-cloud-{k}.ply"))));
+        let outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
+        refuse_overlap(&inputs, &outputs)?;
+    }
     let mut options = CheckerboardOptions::new(lidar.model.default_projection());
     options.lidar_corners = lidar_corners;
     let mut analyses = Vec::new();
@@ -341,12 +387,6 @@ pub fn run_calibrate_checkerboard(
     let pose = calib.camera_from_lidar;
 
     // Outputs: the calibrated rig and the coloured clouds beside it.
-    let out = out.unwrap_or_else(|| {
-        shots[0].clouds[0]
-            .parent()
-            .unwrap_or(std::path::Path::new("."))
-            .join("calibrated-rig.toml")
-    });
     let mut calibrated = rig.clone();
     if let Some(l) = calibrated.lidar3d.as_mut() {
         l.calibration = Some(Lidar3dCalibration {

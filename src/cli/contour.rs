@@ -8,6 +8,7 @@ use serde_json::json;
 
 use lidarcam::contour::{ContourDetector, Detection, LabelOptions, paper_label};
 use lidarcam::image_decode::read_image_file;
+use lidarcam::output_file::{Output, refuse_overlap, save_image};
 
 use crate::print_json;
 
@@ -100,13 +101,18 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
             threshold,
             json,
         } => {
+            let model_path = model.clone();
             let mut detector = load_detector(model)?;
             detector.threshold = threshold;
+            let mut inputs = vec![image.as_path()];
+            inputs.extend(model_path.as_deref());
+            if let Some(o) = &out {
+                refuse_overlap(&inputs, &[Output::File(o)])?;
+            }
             let img = read_image_file(&image)?.into_rgb8();
             let d = detector.detect(&img)?;
             if let Some(o) = &out {
-                overlay_contours(&img, &d)
-                    .save(o)
+                save_image(&overlay_contours(&img, &d), o)
                     .with_context(|| format!("writing {}", o.display()))?;
             }
             if json {
@@ -172,6 +178,10 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
             if !(0.0..=1.0).contains(&min_saturation) {
                 bail!("--min-saturation must be in [0, 1], got {min_saturation}");
             }
+            refuse_overlap(&[&image], &[Output::File(&out)])?;
+            if let Some(f) = &filled {
+                refuse_overlap(&[&image], &[Output::File(f)])?;
+            }
             let img = read_image_file(&image)?.into_rgb8();
             let opts = LabelOptions {
                 min_saturation,
@@ -184,12 +194,10 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
                 ..LabelOptions::default()
             };
             let r = paper_label(&img, &opts);
-            r.label
-                .save(&out)
+            save_image(&r.label, &out)
                 .with_context(|| format!("writing {}", out.display()))?;
             if let Some(f) = &filled {
-                r.filled
-                    .save(f)
+                save_image(&r.filled, f)
                     .with_context(|| format!("writing {}", f.display()))?;
             }
             if json {

@@ -10,6 +10,7 @@ use clap::Subcommand;
 use serde_json::json;
 
 use lidarcam::log::LogReader;
+use lidarcam::output_file::{AtomicFile, Output};
 use lidarcam::log::reader::decode_scan;
 use lidarcam::log::record::{RecordConfig, record};
 use lidarcam::rig::Rig;
@@ -52,6 +53,11 @@ pub fn run_record(
     capture_dir: Option<PathBuf>,
     json: bool,
 ) -> Result<()> {
+    // The log is written under its final name as it goes (each chunk synced), so a killed
+    // recorder leaves what it recorded readable; it must not be one of the inputs.
+    let mut outputs = vec![Output::File(&out)];
+    outputs.extend(capture_dir.as_deref().map(Output::Dir));
+    lidarcam::output_file::refuse_overlap(&[&rig], &outputs)?;
     let rig = Rig::load(&rig)?;
     if let Some(d) = &capture_dir {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
@@ -180,10 +186,12 @@ pub fn run(cmd: LogCommand) -> Result<()> {
             }
         }
         LogCommand::ExportScans { log, topic, csv } => {
+            lidarcam::output_file::refuse_overlap(&[&log], &[Output::File(&csv)])?;
             let mut reader = LogReader::open(&log)?;
-            let file = std::fs::File::create(&csv)
+            // Renamed into place once complete (`commit` below): a failed or killed export
+            // leaves the previous CSV or none.
+            let mut out = AtomicFile::create(&csv)
                 .with_context(|| format!("creating {}", csv.display()))?;
-            let mut out = std::io::BufWriter::new(file);
             writeln!(out, "scan,stamp,ray,angle_rad,range_m,intensity,ray_time")?;
             let (mut scans, mut bad) = (0u64, 0u64);
             let mut seen_topic = false;
@@ -221,10 +229,11 @@ pub fn run(cmd: LogCommand) -> Result<()> {
                     ),
                 }
             }
-            out.flush()?;
             if !seen_topic {
                 bail!("{}: no messages on topic {topic}", log.display());
             }
+            out.commit()
+                .with_context(|| format!("writing {}", csv.display()))?;
             println!(
                 "wrote {scans} scans to {}{}",
                 csv.display(),

@@ -9,6 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lidarcam::contour::detect::ContourDetector;
 use lidarcam::map::build::{ContourSource, MapConfig, MapReport, MapResult, build_map};
 use lidarcam::map::write::write_map_outputs;
+use lidarcam::output_file::Output;
 use lidarcam::rig::Rig;
 
 #[derive(clap::Args)]
@@ -223,6 +224,17 @@ pub fn run(args: MapArgs) -> Result<()> {
         args.voxel.is_finite() && args.voxel > 0.0,
         "--voxel must be a positive number of metres"
     );
+    // Before any work: the outputs must not be (or hold) the inputs.
+    let mut inputs = vec![args.rig.as_path(), args.log.as_path()];
+    inputs.extend(args.model.as_deref());
+    lidarcam::output_file::refuse_overlap_in_dir(
+        &inputs,
+        &args.out,
+        &lidarcam::map::write::MAP_FILES,
+    )?;
+    if let Some(d) = &args.frames_dir {
+        lidarcam::output_file::refuse_overlap(&inputs, &[Output::Dir(d)])?;
+    }
     let result = map_log(
         &args.rig,
         &args.log,

@@ -35,6 +35,10 @@ pub fn run(what: RigCommand) -> Result<()> {
             force,
             json,
         } => {
+            lidarcam::output_file::refuse_overlap(
+                &[&log],
+                &[lidarcam::output_file::Output::File(&out)],
+            )?;
             let draft = draft_rig(&log)?;
             draft.write(&out, force)?;
             let rig = &draft.rig;

@@ -52,6 +52,18 @@ pub struct RunArgs {
 }
 
 pub fn run_cmd(args: RunArgs) -> Result<()> {
+    {
+        use lidarcam::output_file::{Output, refuse_overlap};
+        let mut inputs = vec![args.rig.as_path()];
+        inputs.extend(args.model.as_deref());
+        let mut outputs = Vec::new();
+        outputs.extend(args.record.as_deref().map(Output::File));
+        outputs.extend(args.map.as_deref().map(Output::Dir));
+        if args.emulate {
+            outputs.push(Output::Dir(&args.out));
+        }
+        refuse_overlap(&inputs, &outputs)?;
+    }
     let rig = Rig::load(&args.rig)?;
     let stop = interrupted();
     let mut config = RunConfig::new(&args.rig);

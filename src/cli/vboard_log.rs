@@ -27,6 +27,26 @@ pub fn run_calibrate(
         bail!("--scans must be at least 1");
     }
     let rig = Rig::load(rig_path)?;
+    // Before any work: no output may be (or hold) the rig or the log.
+    let inputs = [rig_path, log];
+    if let Some(dir) = save_session {
+        lidarcam::output_file::refuse_overlap(
+            &inputs,
+            &[lidarcam::output_file::Output::Dir(dir)],
+        )?;
+    }
+    let default_out = match save_session {
+        Some(dir) => dir.join("calibrated-rig.toml"),
+        None => log
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join("calibrated-rig.toml"),
+    };
+    lidarcam::demo::refuse_calibration_overlap(
+        &inputs,
+        &rig,
+        out.as_deref().unwrap_or(&default_out),
+    )?;
     let cfg = LogPosesConfig {
         scans_per_pose: scans,
         ..LogPosesConfig::default()

@@ -27,9 +27,9 @@ use crate::log::msgs::RosMessage;
 const CHUNK_BYTES: u64 = 1 << 20;
 /// Records larger than this are taken for corruption, not read into memory.
 const MAX_RECORD_BYTES: u64 = 1 << 30;
-/// Chunks claiming more than this uncompressed are taken for corruption: the `mcap` crate
-/// allocates the claimed size before decompressing (found by fuzzing).
-const MAX_CHUNK_UNCOMPRESSED: u64 = 512 << 20;
+/// Chunks claiming more than this uncompressed are taken for corruption or a decompression
+/// bomb: the size is checked before anything is allocated or decompressed.
+const MAX_CHUNK_UNCOMPRESSED: u64 = crate::log::MAX_DECOMPRESSED_BYTES;
 
 /// QoS rosbag2 records for ordinary sensor topics: reliable, volatile, keep last 10.
 const QOS_DEFAULT: &str = "- history: 1\n  depth: 10\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n  avoid_ros_namespace_conventions: false\n";
@@ -91,15 +91,52 @@ pub struct LogWriter {
     /// Sync each finished chunk to disk (`fdatasync`), for power cuts.
     pub sync_chunks: bool,
     messages: u64,
+    /// With [`LogWriter::create_atomic`]: the temporary file [`LogWriter::finish`] renames
+    /// to `path` (removed if the writer is dropped unfinished).
+    temp: Option<tempfile::TempPath>,
 }
 
 impl LogWriter {
+    /// Writes the log under its final name as it goes: what `record` wants, since a killed
+    /// recorder then leaves every complete (synced) chunk readable at the path it was given.
     pub fn create(path: &Path) -> Result<LogWriter, LogError> {
         let io = |source| LogError::Io {
             path: path.to_path_buf(),
             source,
         };
-        let file = Arc::new(File::create(path).map_err(io)?);
+        Self::with_file(path, File::create(path).map_err(io)?, None)
+    }
+
+    /// Writes the log under a temporary name beside `path`, renamed to `path` by
+    /// [`LogWriter::finish`]: for a log made from other data (a map, a simulation), which a
+    /// crash should leave as it was or absent, never half-written.
+    pub fn create_atomic(path: &Path) -> Result<LogWriter, LogError> {
+        let io = |source| LogError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        let mut prefix = std::ffi::OsString::from(".");
+        prefix.push(path.file_name().unwrap_or_default());
+        prefix.push(".");
+        let (file, temp) = tempfile::Builder::new()
+            .prefix(&prefix)
+            .suffix(".tmp")
+            .tempfile_in(dir)
+            .map_err(io)?
+            .into_parts();
+        Self::with_file(path, file, Some(temp))
+    }
+
+    fn with_file(
+        path: &Path,
+        file: File,
+        temp: Option<tempfile::TempPath>,
+    ) -> Result<LogWriter, LogError> {
+        let file = Arc::new(file);
         let sink = BufWriter::with_capacity(1 << 16, SharedFile(file.clone()));
         let writer = mcap::WriteOptions::new()
             .profile("ros2")
@@ -121,6 +158,7 @@ impl LogWriter {
             flush_interval: Duration::from_secs(1),
             sync_chunks: true,
             messages: 0,
+            temp,
         })
     }
 
@@ -268,6 +306,18 @@ impl LogWriter {
             source,
         })?;
         let _ = self.file.sync_all();
+        if let Some(temp) = self.temp.take() {
+            crate::output_file::set_output_permissions(&self.file).map_err(|source| {
+                LogError::Io {
+                    path: self.path.clone(),
+                    source,
+                }
+            })?;
+            temp.persist(&self.path).map_err(|e| LogError::Io {
+                path: self.path.clone(),
+                source: e.error,
+            })?;
+        }
         Ok(())
     }
 }
@@ -610,8 +660,9 @@ fn chunk_records(
 ) -> Result<(Vec<Record<'static>>, Option<String>), String> {
     if h.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
         return Err(format!(
-            "chunk claims {} bytes uncompressed",
-            h.uncompressed_size
+            "chunk claims {} bytes uncompressed, more than the {} MiB limit on a decompressed chunk",
+            h.uncompressed_size,
+            MAX_CHUNK_UNCOMPRESSED >> 20
         ));
     }
     let size = h.uncompressed_size as usize;

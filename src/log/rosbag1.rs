@@ -1081,6 +1081,15 @@ fn in_chunk(chunk: &OpenChunk, e: BagError) -> BagError {
 /// and checks it against the `size` the chunk header gives. Returns what decompressed, even
 /// when the data is damaged or cut short, with what went wrong.
 fn decompress_chunk(compression: &str, raw: &[u8], size: u32) -> (Vec<u8>, Option<String>) {
+    if u64::from(size) > crate::log::MAX_DECOMPRESSED_BYTES {
+        return (
+            Vec::new(),
+            Some(format!(
+                "the chunk claims {size} bytes uncompressed, more than the {} MiB limit on a decompressed chunk",
+                crate::log::MAX_DECOMPRESSED_BYTES >> 20
+            )),
+        );
+    }
     let decoder: Box<dyn Read + '_> = match compression {
         "bz2" => Box::new(bzip2::read::BzDecoder::new(raw)),
         _ => match lz4::Decoder::new(raw) {

@@ -697,7 +697,9 @@ impl Rosbag2Reader {
             let next = part.reader.next_message();
             let mut m = std::mem::replace(&mut part.head, next)?;
             if self.message_compression {
-                match zstd::decode_all(&m.data[..]) {
+                match zstd::stream::read::Decoder::new(&m.data[..])
+                    .and_then(crate::log::read_decompressed)
+                {
                     Ok(data) => m.data = data,
                     Err(e) => {
                         self.notes.push(note(format!(

@@ -33,8 +33,7 @@
 //!
 //! Not for: building the map (see [`super`]) or reading these files back.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use image::{ImageFormat, Rgb, RgbImage};
@@ -240,7 +239,7 @@ pub fn write_objects_csv(path: &Path, objects: &[MapObject]) -> Result<(), Outpu
         out.push_str(&cells.join(","));
         out.push('\n');
     }
-    std::fs::write(path, out).map_err(io_err(path))
+    crate::output_file::write_atomic(path, out).map_err(io_err(path))
 }
 
 #[derive(Serialize)]
@@ -251,8 +250,7 @@ struct ObjectsFile<'a> {
 
 /// Writes the objects as pretty-printed JSON: `{"frame": "odom", "objects": [...]}`.
 pub fn write_objects_json(path: &Path, objects: &[MapObject]) -> Result<(), OutputError> {
-    let file = File::create(path).map_err(io_err(path))?;
-    let mut w = BufWriter::new(file);
+    let mut w = crate::output_file::AtomicFile::create(path).map_err(io_err(path))?;
     let doc = ObjectsFile {
         frame: WORLD_FRAME,
         objects,
@@ -262,7 +260,7 @@ pub fn write_objects_json(path: &Path, objects: &[MapObject]) -> Result<(), Outp
         source,
     })?;
     w.write_all(b"\n").map_err(io_err(path))?;
-    w.flush().map_err(io_err(path))
+    w.commit().map_err(io_err(path))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -470,7 +468,7 @@ pub fn write_map_mcap(
     };
     let stamp = Time::from_secs_f64(stamp_s);
     let t = stamp.to_nanos();
-    let mut w = LogWriter::create(path).map_err(log)?;
+    let mut w = LogWriter::create_atomic(path).map_err(log)?;
     w.write(TOPIC_POINTS, t, &map_cloud_msg(points, stamp))
         .map_err(log)?;
     w.write(TOPIC_OBJECTS, t, &object_markers(objects, stamp))
@@ -567,8 +565,7 @@ impl View {
 
 /// Writes [`render_overview`]'s image as a PNG.
 pub fn write_overview_png(path: &Path, overview: &Overview<'_>) -> Result<(), OutputError> {
-    render_overview(overview)
-        .save_with_format(path, ImageFormat::Png)
+    crate::output_file::save_image_with_format(&render_overview(overview), path, ImageFormat::Png)
         .map_err(|source| OutputError::Image {
             path: path.to_path_buf(),
             source: Box::new(source),

@@ -185,6 +185,16 @@ pub enum CloudError {
         available_bytes: u64,
     },
 
+    /// A header claiming more points, or a compressed block larger, than a cloud may have:
+    /// refused before anything is allocated or decompressed.
+    #[error("{file}: the header claims {claimed} {what}, more than the limit of {limit}")]
+    HeaderTooLarge {
+        file: String,
+        what: &'static str,
+        claimed: u64,
+        limit: u64,
+    },
+
     /// ASCII data ends before the header's point count.
     #[error("{file}: ascii data ends at line {line} after {found} {what}, header says {expected}")]
     TooFewRecords {
@@ -536,8 +546,12 @@ impl Format {
     }
 }
 
+/// The largest cloud file read (a regular file; a device or FIFO is read up to
+/// [`crate::input_file::MAX_STREAM_BYTES`]).
+pub const MAX_CLOUD_FILE_BYTES: u64 = 4 << 30;
+
 fn read_file(path: &Path) -> Result<Vec<u8>, CloudError> {
-    std::fs::read(path).map_err(|source| CloudError::Io {
+    crate::input_file::read_bounded(path, MAX_CLOUD_FILE_BYTES).map_err(|source| CloudError::Io {
         file: path.display().to_string(),
         action: "reading",
         source,
@@ -545,7 +559,7 @@ fn read_file(path: &Path) -> Result<Vec<u8>, CloudError> {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), CloudError> {
-    std::fs::write(path, bytes).map_err(|source| CloudError::Io {
+    crate::output_file::write_atomic(path, bytes).map_err(|source| CloudError::Io {
         file: path.display().to_string(),
         action: "writing",
         source,

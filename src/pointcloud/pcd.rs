@@ -79,6 +79,14 @@ pub enum PcdEncoding {
     BinaryCompressed,
 }
 
+/// The most points a cloud file may claim (16 million, several seconds of the densest
+/// spinning LiDARs; as decoded, up to about 700 MB). More is refused before anything is
+/// allocated.
+pub const MAX_CLOUD_POINTS: u64 = 16_000_000;
+
+/// The most a PCD `binary_compressed` block may decompress to.
+pub const MAX_DECOMPRESSED_CLOUD_BYTES: u64 = 256 << 20;
+
 /// Reads a PCD file; see [`parse_pcd`].
 pub fn read_pcd(path: &Path) -> Result<PointCloud, CloudError> {
     let bytes = read_file(path)?;
@@ -90,6 +98,14 @@ pub fn read_pcd(path: &Path) -> Result<PointCloud, CloudError> {
 /// included.
 pub fn parse_pcd(bytes: &[u8], name: &str) -> Result<PointCloud, CloudError> {
     let h = parse_header(bytes, name)?;
+    if h.points > MAX_CLOUD_POINTS {
+        return Err(CloudError::HeaderTooLarge {
+            file: name.to_string(),
+            what: "points",
+            claimed: h.points,
+            limit: MAX_CLOUD_POINTS,
+        });
+    }
     let targets = map_fields(name, h.fields.iter().map(|f| (f.name.as_str(), true)))?;
     let available = (bytes.len() - h.data_offset) as u64;
     let truncated = |offset: usize, what: String, expected_bytes: u64, available_bytes: u64| {
@@ -158,6 +174,15 @@ pub fn parse_pcd(bytes: &[u8], name: &str) -> Result<PointCloud, CloudError> {
             let u32_at =
                 |o: usize| u32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]);
             let (compressed, uncompressed) = (u32_at(at) as u64, u32_at(at + 4) as u64);
+            // LZF expands up to 88 times: a small file could otherwise decompress to 4 GiB.
+            if uncompressed > MAX_DECOMPRESSED_CLOUD_BYTES {
+                return Err(CloudError::HeaderTooLarge {
+                    file: name.to_string(),
+                    what: "bytes uncompressed in its binary_compressed block",
+                    claimed: uncompressed,
+                    limit: MAX_DECOMPRESSED_CLOUD_BYTES,
+                });
+            }
             if compressed > available - 8 {
                 return Err(truncated(
                     at + 8,

@@ -68,6 +68,14 @@ pub fn parse_ply(bytes: &[u8], name: &str) -> Result<PointCloud, CloudError> {
         });
     };
     let vertex = &h.elements[vi];
+    if vertex.count > super::pcd::MAX_CLOUD_POINTS {
+        return Err(CloudError::HeaderTooLarge {
+            file: name.to_string(),
+            what: "vertices",
+            claimed: vertex.count,
+            limit: super::pcd::MAX_CLOUD_POINTS,
+        });
+    }
     let targets = map_fields(
         name,
         vertex

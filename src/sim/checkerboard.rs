@@ -555,8 +555,7 @@ pub fn write_shot(shot: &CheckerboardShot, dir: &Path) -> Result<(), String> {
     crate::pointcloud::write_cloud(&dir.join("cloud.pcd"), &shot.cloud)
         .map_err(|e| e.to_string())?;
     let image_path = dir.join("image.png");
-    shot.image
-        .save(&image_path)
+    crate::output_file::save_image(&shot.image, &image_path)
         .map_err(|e| format!("cannot write {}: {e}", image_path.display()))?;
     shot.rig
         .save(
@@ -566,7 +565,7 @@ pub fn write_shot(shot: &CheckerboardShot, dir: &Path) -> Result<(), String> {
         .map_err(|e| e.to_string())?;
     let truth = toml::to_string(&shot.truth).map_err(|e| e.to_string())?;
     let truth_path = dir.join("truth.toml");
-    std::fs::write(
+    crate::output_file::write_atomic(
         &truth_path,
         format!("# Ground truth of a simulated checkerboard shot.\n\n{truth}"),
     )
@@ -577,7 +576,7 @@ pub fn write_shot(shot: &CheckerboardShot, dir: &Path) -> Result<(), String> {
         image::Luma([(intensity.image.get_pixel(x, y)[0] * 255.0).round() as u8])
     });
     let path = dir.join("intensity.png");
-    grey.save(&path)
+    crate::output_file::save_image(&grey, &path)
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
@@ -696,12 +695,12 @@ pub fn write_intrinsics_views(
         .map_err(|e| format!("cannot create {}: {e}", images_dir.display()))?;
     for (img, view) in images.iter().zip(&truth.views) {
         let path = dir.join(&view.image);
-        img.save(&path)
+        crate::output_file::save_image(img, &path)
             .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
     }
     let text = toml::to_string(truth).map_err(|e| e.to_string())?;
     let path = dir.join("truth.toml");
-    std::fs::write(
+    crate::output_file::write_atomic(
         &path,
         format!("# Ground truth of simulated intrinsics views.\n\n{text}"),
     )

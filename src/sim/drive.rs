@@ -313,7 +313,7 @@ pub fn simulate_drive(
     let (scene, objects) = drive_scene(config.seed, &trajectory, config.seconds);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let t0 = config.start_time_s;
-    let mut log = LogWriter::create(out)?;
+    let mut log = LogWriter::create_atomic(out)?;
 
     let (tf, _) = rig_static_transforms(rig, t0);
     log.write("/tf_static", nanos(t0), &tf)?;

@@ -360,7 +360,7 @@ pub fn simulate_vboard_log(
     }
     scans.sort_by_key(|s| s.0);
 
-    let mut log = LogWriter::create(out)?;
+    let mut log = LogWriter::create_atomic(out)?;
     let (tf, _) = rig_static_transforms(rig, t0);
     log.write("/tf_static", nanos(t0), &tf)?;
     let still: Vec<StillTruth> = path
