@@ -34,7 +34,10 @@ impl AtomicFile {
             _ => Path::new("."),
         };
         let name = path.file_name().ok_or_else(|| {
-            io::Error::new(io::ErrorKind::InvalidInput, "the output path has no file name")
+            io::Error::new(
+                io::ErrorKind::InvalidInput,
+                "the output path has no file name",
+            )
         })?;
         let mut prefix = std::ffi::OsString::from(".");
         prefix.push(name);
@@ -299,7 +302,10 @@ mod tests {
         assert_eq!(std::fs::read(&p).unwrap(), b"old");
         write_atomic(&p, b"new").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"new");
-        let names: Vec<_> = std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().file_name()).collect();
+        let names: Vec<_> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
         assert_eq!(names, ["out.txt"], "temporary files left behind");
         std::fs::remove_dir_all(&d).unwrap();
     }

@@ -267,19 +267,17 @@ impl Session {
             image: image.map(Path::to_path_buf),
             error: Box::new(error),
         };
-        let bytes = crate::input_file::read_bounded(
-            &image_path,
-            crate::image_decode::MAX_IMAGE_FILE_BYTES,
-        )
-        .map_err(|source| {
-            unreadable(
-                Some(&image_path),
-                SessionError::Read {
-                    path: image_path.clone(),
-                    source,
-                },
-            )
-        })?;
+        let bytes =
+            crate::input_file::read_bounded(&image_path, crate::image_decode::MAX_IMAGE_FILE_BYTES)
+                .map_err(|source| {
+                    unreadable(
+                        Some(&image_path),
+                        SessionError::Read {
+                            path: image_path.clone(),
+                            source,
+                        },
+                    )
+                })?;
         let image = crate::image_decode::decode_bytes(&bytes)
             .map_err(|source| {
                 unreadable(
@@ -293,19 +291,16 @@ impl Session {
             .into_rgb8();
         let mut scans = BTreeMap::new();
         for lidar in &self.manifest.lidars {
-            let rel = files
-                .scans
-                .get(lidar)
-                .ok_or_else(|| {
-                    unreadable(
-                        None,
-                        SessionError::MissingLidar {
-                            path: self.dir.join(MANIFEST),
-                            pose: files.index,
-                            lidar: lidar.clone(),
-                        },
-                    )
-                })?;
+            let rel = files.scans.get(lidar).ok_or_else(|| {
+                unreadable(
+                    None,
+                    SessionError::MissingLidar {
+                        path: self.dir.join(MANIFEST),
+                        pose: files.index,
+                        lidar: lidar.clone(),
+                    },
+                )
+            })?;
             let list = read_scans(&self.dir.join(rel)).map_err(|e| unreadable(None, e))?;
             scans.insert(lidar.clone(), list);
         }
@@ -341,11 +336,12 @@ impl Session {
                     source,
                 })?;
             }
-            crate::output_file::save_image(&pose.image, &image_path)
-                .map_err(|source| SessionError::ImageWrite {
+            crate::output_file::save_image(&pose.image, &image_path).map_err(|source| {
+                SessionError::ImageWrite {
                     path: image_path,
                     source,
-                })?;
+                }
+            })?;
             let mut scans = BTreeMap::new();
             for (lidar, list) in &pose.scans {
                 let rel = format!("{sub}/{lidar}.json");

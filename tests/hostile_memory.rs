@@ -148,12 +148,8 @@ fn fixtures() -> &'static Fixtures {
         let bomb_png = dir.join("bomb.png");
         std::fs::write(&bomb_png, png_bomb(20000, 20000)).unwrap();
         let shot = dir.join("shot");
-        let (ok, _, err) = crate::common::lidarcam(&[
-            "sim",
-            "checkerboard",
-            "--out",
-            shot.to_str().unwrap(),
-        ]);
+        let (ok, _, err) =
+            crate::common::lidarcam(&["sim", "checkerboard", "--out", shot.to_str().unwrap()]);
         assert!(ok, "{err}");
         Fixtures {
             dir,
@@ -188,12 +184,19 @@ fn a_png_bomb_costs_no_memory_in_any_command() {
     let limit = ["decoding limit"];
     check_bounded(
         "contour detect",
-        &["contour", "detect", s(&f.bomb_png)],
+        &["contour", "detect", "--image", s(&f.bomb_png)],
         &limit,
     );
     check_bounded(
         "contour label",
-        &["contour", "label", s(&f.bomb_png), "--out", s(&f.dir.join("label.png"))],
+        &[
+            "contour",
+            "label",
+            "--image",
+            s(&f.bomb_png),
+            "--out",
+            s(&f.dir.join("label.png")),
+        ],
         &limit,
     );
     check_bounded(
@@ -225,8 +228,14 @@ fn a_png_bomb_in_a_vboard_session_costs_one_pose_and_no_memory() {
     let f = fixtures();
     let sim = crate::common::session(6, 41);
     let data = f.dir.join("vboard-session");
-    lidarcam::session::Session::write(&data, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
-        .unwrap();
+    lidarcam::session::Session::write(
+        &data,
+        &sim.camera,
+        &sim.lidars,
+        &sim.poses,
+        Some(&sim.truth),
+    )
+    .unwrap();
     std::fs::copy(&f.bomb_png, data.join("pose_003/camera.png")).unwrap();
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
     let args = [
@@ -254,7 +263,10 @@ fn a_png_bomb_in_a_vboard_session_costs_one_pose_and_no_memory() {
         .find(|s| s["pose"] == 3)
         .unwrap_or_else(|| panic!("pose 3 not skipped: {v}"));
     assert!(
-        bomb["image"].as_str().unwrap().ends_with("pose_003/camera.png"),
+        bomb["image"]
+            .as_str()
+            .unwrap()
+            .ends_with("pose_003/camera.png"),
         "{bomb}"
     );
     assert!(

@@ -68,7 +68,11 @@ fn no_command_writes_over_its_input() {
     let linked = tempdir("hostile-outputs-link");
     let _ = std::fs::remove_file(linked.join("to-dir"));
     std::os::unix::fs::symlink(&dir, linked.join("to-dir")).unwrap();
-    run("map --out a symlink to DIR", map(&linked.join("to-dir")), &log);
+    run(
+        "map --out a symlink to DIR",
+        map(&linked.join("to-dir")),
+        &log,
+    );
     let hard = tempdir("hostile-outputs-hard");
     let _ = std::fs::remove_file(hard.join("objects.json"));
     std::fs::hard_link(&log, hard.join("objects.json")).unwrap();
@@ -96,9 +100,17 @@ fn no_command_writes_over_its_input() {
     );
     run(
         "log export-scans --csv the log",
-        ["log", "export-scans", s(&log), "--topic", "/lidar_low/scan", "--csv", s(&log)]
-            .map(String::from)
-            .to_vec(),
+        [
+            "log",
+            "export-scans",
+            s(&log),
+            "--topic",
+            "/lidar_low/scan",
+            "--csv",
+            s(&log),
+        ]
+        .map(String::from)
+        .to_vec(),
         &log,
     );
     run(
@@ -128,16 +140,30 @@ fn no_command_writes_over_its_input() {
         .unwrap();
     run(
         "contour label --out the image",
-        ["contour", "label", s(&image), "--out", s(&dir.join("./image.png"))]
-            .map(String::from)
-            .to_vec(),
+        [
+            "contour",
+            "label",
+            "--image",
+            s(&image),
+            "--out",
+            s(&dir.join("./image.png")),
+        ]
+        .map(String::from)
+        .to_vec(),
         &image,
     );
     run(
         "contour detect --out the image",
-        ["contour", "detect", s(&image), "--out", s(&image)]
-            .map(String::from)
-            .to_vec(),
+        [
+            "contour",
+            "detect",
+            "--image",
+            s(&image),
+            "--out",
+            s(&image),
+        ]
+        .map(String::from)
+        .to_vec(),
         &image,
     );
     // A folder beside the inputs is fine.
@@ -239,7 +265,10 @@ fn a_map_killed_while_it_writes_leaves_the_previous_outputs_or_none() {
             };
             child.wait().unwrap();
             kills += usize::from(killed);
-            check(&format!("killed at temporary file {n} (fresh {fresh})"), fresh);
+            check(
+                &format!("killed at temporary file {n} (fresh {fresh})"),
+                fresh,
+            );
             // Put the complete outputs back for the next round.
             if fresh || killed {
                 assert!(spawn().wait().unwrap().success());
@@ -285,7 +314,10 @@ fn one_unreadable_or_wrong_size_view_costs_that_view() {
     assert_eq!(skipped.len(), 1, "{v}");
     assert_eq!(skipped[0]["image"], s(&images[2]), "{v}");
     assert!(
-        skipped[0]["reason"].as_str().unwrap().contains("corrupt PNG"),
+        skipped[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("corrupt PNG"),
         "{v}"
     );
     // The truth is met still (five good views).
@@ -293,13 +325,22 @@ fn one_unreadable_or_wrong_size_view_costs_that_view() {
     // Too few left: an error naming each skipped view and how many are needed.
     let (ok, _, err) = all(&images[1..3]);
     assert!(!ok);
-    assert!(err.contains("at least 3 are needed") && err.contains(s(&images[2])), "{err}");
+    assert!(
+        err.contains("at least 3 are needed") && err.contains(s(&images[2])),
+        "{err}"
+    );
 
     // V-board: every image scaled 2x is refused with both sizes, never calibrated.
     let sim = crate::common::session(6, 43);
     let data = dir.join("vboard");
-    lidarcam::session::Session::write(&data, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth))
-        .unwrap();
+    lidarcam::session::Session::write(
+        &data,
+        &sim.camera,
+        &sim.lidars,
+        &sim.poses,
+        Some(&sim.truth),
+    )
+    .unwrap();
     let calibrate = || {
         lidarcam(&[
             "calibrate",
@@ -361,10 +402,16 @@ fn one_unreadable_or_wrong_size_view_costs_that_view() {
         .find(|s| s["pose"] == 1)
         .unwrap_or_else(|| panic!("{v}"));
     assert!(
-        bad["image"].as_str().unwrap().ends_with("pose_001/camera.png"),
+        bad["image"]
+            .as_str()
+            .unwrap()
+            .ends_with("pose_001/camera.png"),
         "{bad}"
     );
-    assert!(bad["reason"].as_str().unwrap().contains("corrupt PNG"), "{bad}");
+    assert!(
+        bad["reason"].as_str().unwrap().contains("corrupt PNG"),
+        "{bad}"
+    );
     assert!(!skipped.iter().any(|s| s["pose"] == 2), "{v}");
     assert_eq!(v["lidars"].as_array().unwrap().len(), 2, "{v}");
 }

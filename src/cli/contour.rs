@@ -194,11 +194,9 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
                 ..LabelOptions::default()
             };
             let r = paper_label(&img, &opts);
-            save_image(&r.label, &out)
-                .with_context(|| format!("writing {}", out.display()))?;
+            save_image(&r.label, &out).with_context(|| format!("writing {}", out.display()))?;
             if let Some(f) = &filled {
-                save_image(&r.filled, f)
-                    .with_context(|| format!("writing {}", f.display()))?;
+                save_image(&r.filled, f).with_context(|| format!("writing {}", f.display()))?;
             }
             if json {
                 print_json(&json!({

@@ -265,8 +265,8 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             }
         }
         LidarCommand::Decode { input, json } => {
-            let bytes =
-                lidarcam::input_file::read_bounded(&input, 1 << 30).with_context(|| format!("reading {}", input.display()))?;
+            let bytes = lidarcam::input_file::read_bounded(&input, 1 << 30)
+                .with_context(|| format!("reading {}", input.display()))?;
             let decoded = decode_capture(&bytes);
             if json {
                 print_json(&json!({

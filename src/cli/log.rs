@@ -10,9 +10,9 @@ use clap::Subcommand;
 use serde_json::json;
 
 use lidarcam::log::LogReader;
-use lidarcam::output_file::{AtomicFile, Output};
 use lidarcam::log::reader::decode_scan;
 use lidarcam::log::record::{RecordConfig, record};
+use lidarcam::output_file::{AtomicFile, Output};
 use lidarcam::rig::Rig;
 
 use crate::cli::lidar::interrupted;
@@ -190,8 +190,8 @@ pub fn run(cmd: LogCommand) -> Result<()> {
             let mut reader = LogReader::open(&log)?;
             // Renamed into place once complete (`commit` below): a failed or killed export
             // leaves the previous CSV or none.
-            let mut out = AtomicFile::create(&csv)
-                .with_context(|| format!("creating {}", csv.display()))?;
+            let mut out =
+                AtomicFile::create(&csv).with_context(|| format!("creating {}", csv.display()))?;
             writeln!(out, "scan,stamp,ray,angle_rad,range_m,intensity,ray_time")?;
             let (mut scans, mut bad) = (0u64, 0u64);
             let mut seen_topic = false;

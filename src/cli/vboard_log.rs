@@ -30,10 +30,7 @@ pub fn run_calibrate(
     // Before any work: no output may be (or hold) the rig or the log.
     let inputs = [rig_path, log];
     if let Some(dir) = save_session {
-        lidarcam::output_file::refuse_overlap(
-            &inputs,
-            &[lidarcam::output_file::Output::Dir(dir)],
-        )?;
+        lidarcam::output_file::refuse_overlap(&inputs, &[lidarcam::output_file::Output::Dir(dir)])?;
     }
     let default_out = match save_session {
         Some(dir) => dir.join("calibrated-rig.toml"),

@@ -351,8 +351,10 @@ pub fn write_contour_dataset(
         .map(|i| {
             let s = render_contour_sample(seed, i as u64);
             let name = format!("{i:04}.png");
-            crate::output_file::save_image(&s.image, &dir.join("images").join(&name)).map_err(io)?;
-            crate::output_file::save_image(&s.label, &dir.join("labels").join(&name)).map_err(io)?;
+            crate::output_file::save_image(&s.image, &dir.join("images").join(&name))
+                .map_err(io)?;
+            crate::output_file::save_image(&s.label, &dir.join("labels").join(&name))
+                .map_err(io)?;
             crate::output_file::save_image(&s.mask, &dir.join("masks").join(&name)).map_err(io)?;
             Ok(s.objects)
         })
