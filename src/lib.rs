@@ -34,6 +34,7 @@ pub mod lidar3d;
 pub mod live;
 pub mod log;
 pub mod map;
+pub mod output_file;
 pub mod overlay;
 pub mod pointcloud;
 pub mod rig;

@@ -12,6 +12,8 @@ mod devices;
 mod end_to_end;
 mod hostile_causes;
 mod hostile_time;
+mod hostile_memory;
+mod hostile_outputs;
 mod images;
 mod kobuki;
 mod live;

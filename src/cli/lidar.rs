@@ -303,10 +303,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             }
         }
         LidarCommand::Decode { input, json } => {
-            // A FIFO without a writer is waited on for a while, not for ever.
-            let mut bytes = Vec::new();
-            lidarcam::input::open_for_reading(&input, lidarcam::input::STREAM_WAIT)
-                .and_then(|mut f| std::io::Read::read_to_end(&mut f, &mut bytes))
+            let bytes = lidarcam::input::read_bounded(&input, 1 << 30)
                 .with_context(|| format!("reading {}", input.display()))?;
             let decoded = decode_capture(&bytes);
             if json {
