@@ -132,6 +132,15 @@ enum SimCommand {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
+        /// A specular highlight (a ceiling light on glossy print) over part of the board.
+        #[arg(long)]
+        glare: bool,
+        /// Compress each view as JPEG at this quality (1-100) and decode it back.
+        #[arg(long, value_parser = clap::value_parser!(u8).range(1..=100))]
+        jpeg_quality: Option<u8>,
+        /// Two hands holding the board by its edges.
+        #[arg(long)]
+        hands: bool,
     },
     /// A single checkerboard shot for 3D LiDAR to camera calibration: DIR/cloud.pcd,
     /// DIR/image.png, DIR/rig.toml (extrinsic unknown), DIR/truth.toml, DIR/intensity.png.
@@ -339,8 +348,25 @@ fn run() -> Result<()> {
         Command::Contour { what } => cli::contour::run(what)?,
         Command::Compare { seed, out, json } => cli::checkerboard::run_compare(seed, out, json)?,
         Command::Sim {
-            what: SimCommand::Intrinsics { views, seed, out },
-        } => cli::checkerboard::run_sim_intrinsics(views, seed, out)?,
+            what:
+                SimCommand::Intrinsics {
+                    views,
+                    seed,
+                    out,
+                    glare,
+                    jpeg_quality,
+                    hands,
+                },
+        } => cli::checkerboard::run_sim_intrinsics(
+            views,
+            seed,
+            out,
+            lidarcam::sim::checkerboard::PhotoOptions {
+                glare,
+                jpeg_quality,
+                hands,
+            },
+        )?,
         Command::Calibrate {
             what:
                 CalibrateCommand::Checkerboard {

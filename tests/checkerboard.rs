@@ -533,3 +533,59 @@ fn several_shots_calibrate_jointly_and_frames_merge() {
         "window: {half} of {full} board points"
     );
 }
+
+/// `sim intrinsics` with every photo effect: a glare blob over each board, two hands at its
+/// edges, JPEG quality 75. The corners that are reported must stay within 0.3 px of the truth
+/// (`corner_error_max_px`, computed by `calibrate intrinsics` from the truth beside the
+/// images), and the focal length within 0.5% (seed 5: the seed of the clean test above).
+#[test]
+fn intrinsics_from_photo_like_views_with_glare_jpeg_and_hands() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = std::env::temp_dir().join(format!("lidarcam-intr-photo-{}", std::process::id()));
+    let (ok, _, err) = lidarcam(&[
+        "sim",
+        "intrinsics",
+        "--views",
+        "10",
+        "--seed",
+        "5",
+        "--glare",
+        "--hands",
+        "--jpeg-quality",
+        "75",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let truth_text = std::fs::read_to_string(dir.join("truth.toml")).unwrap();
+    assert!(truth_text.contains("jpeg_quality = 75"), "{truth_text}");
+    let images: Vec<String> = (0..10)
+        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
+        .collect();
+    let mut args = vec![
+        "calibrate",
+        "intrinsics",
+        "--board",
+        "9x6",
+        "--square",
+        "0.05",
+        "--json",
+        "--images",
+    ];
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    eprintln!("{v}");
+    let truth = lidarcam::sim::checkerboard::checkerboard_camera().intrinsics;
+    for (key, t) in [("fx", truth.fx), ("fy", truth.fy)] {
+        let e = v[key].as_f64().unwrap();
+        assert!((e - t).abs() / t < 0.005, "{key} {e:.2} vs {t:.2}");
+    }
+    assert!(v["images_used"].as_u64().unwrap() >= 8, "{v}");
+    assert!(v["principal_point_error_px"].as_f64().unwrap() < 3.0, "{v}");
+    assert!(v["corner_error_max_px"].as_f64().unwrap() < 0.3, "{v}");
+    assert!(v["corner_error_rms_px"].as_f64().unwrap() < 0.1, "{v}");
+    assert_eq!(v["distortion_error"].as_array().unwrap().len(), 5);
+    std::fs::remove_dir_all(&dir).ok();
+}

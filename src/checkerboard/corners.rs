@@ -15,6 +15,26 @@ use super::plane::Plane;
 
 /// ChESS response at every pixel, the maximum over the given ring radii (pixels). Pixels
 /// closer than the largest radius to the border get `f32::MIN`.
+/// cos(k pi / 8), k = 0..16; sin(k pi / 8) is entry (k + 12) % 16.
+const RING16_COS: [f32; 16] = [
+    1.0,
+    0.923_879_5,
+    0.707_106_8,
+    0.382_683_4,
+    0.0,
+    -0.382_683_4,
+    -0.707_106_8,
+    -0.923_879_5,
+    -1.0,
+    -0.923_879_5,
+    -0.707_106_8,
+    -0.382_683_4,
+    0.0,
+    0.382_683_4,
+    0.707_106_8,
+    0.923_879_5,
+];
+
 pub(crate) fn chess_response(img: &Plane, radii: &[f64]) -> Plane {
     let mut out = Plane::new(img.w, img.h);
     out.data.iter_mut().for_each(|v| *v = f32::MIN);
@@ -44,9 +64,20 @@ pub(crate) fn chess_response(img: &Plane, radii: &[f64]) -> Plane {
                 for n in 0..4 {
                     sum_resp += ((s[n] + s[n + 8]) - (s[n + 4] + s[n + 12])).abs();
                 }
+                // The ring's first harmonic is a linear brightness ramp across it (the flank
+                // of a glare blob, uneven light), which an X-junction never has: taken out of
+                // the opposite-sample differences, the ramp no longer cancels the response of
+                // a corner on it. Edges still score below zero (their sum term is ~0).
+                let (mut a1, mut b1) = (0.0, 0.0);
+                for k in 0..16 {
+                    a1 += s[k] * RING16_COS[k];
+                    b1 += s[k] * RING16_COS[(k + 12) % 16];
+                }
+                let (a1, b1) = (a1 / 8.0, b1 / 8.0);
                 let mut diff_resp = 0.0;
                 for n in 0..8 {
-                    diff_resp += (s[n] - s[n + 8]).abs();
+                    let ramp = 2.0 * (a1 * RING16_COS[n] + b1 * RING16_COS[(n + 12) % 16]);
+                    diff_resp += (s[n] - s[n + 8] - ramp).abs();
                 }
                 let ring_mean = s.iter().sum::<f32>() / 16.0;
                 let ci = c as usize;
@@ -236,6 +267,35 @@ fn ring_analysis(img: &Plane, c: Vector2<f64>, r: f64, limits: &XTestLimits) -> 
     }
     let mean = raw.iter().sum::<f64>() / n as f64;
     raw.iter_mut().for_each(|v| *v -= mean);
+    ring_sectors(c, r, &raw, limits).or_else(|| {
+        // A corner on a brightness ramp (a glare blob's flank) has the ramp as the ring's
+        // first harmonic: its light sectors differ and its crossings shift. An X-junction has
+        // no first harmonic of its own, so the ring is tried once more without it.
+        let (mut a1, mut b1) = (0.0, 0.0);
+        for (k, v) in raw.iter().enumerate() {
+            let a = k as f64 * step;
+            a1 += v * a.cos();
+            b1 += v * a.sin();
+        }
+        let (a1, b1) = (2.0 * a1 / n as f64, 2.0 * b1 / n as f64);
+        let mut flat = raw;
+        for (k, v) in flat.iter_mut().enumerate() {
+            let a = k as f64 * step;
+            *v -= a1 * a.cos() + b1 * a.sin();
+        }
+        ring_sectors(c, r, &flat, limits)
+    })
+}
+
+/// Sector analysis of mean-free ring samples `raw` around `c`.
+fn ring_sectors(
+    c: Vector2<f64>,
+    r: f64,
+    raw: &[f64; RING_SAMPLES],
+    limits: &XTestLimits,
+) -> Option<XCorner> {
+    let n = RING_SAMPLES;
+    let step = 2.0 * PI / n as f64;
     // A [1 2 1] circular smoothing against single-sample noise crossings.
     let mut sm = [0f64; RING_SAMPLES];
     for k in 0..n {

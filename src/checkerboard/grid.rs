@@ -501,6 +501,7 @@ impl SquareCheck {
 pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> Option<SquareCheck> {
     let mut light = Vec::new();
     let mut dark = Vec::new();
+    let mut levels: HashMap<(i32, i32), f64> = HashMap::new();
     let (imin, imax, jmin, jmax) = extent(&g.cells);
     for i in imin..imax {
         for j in jmin..jmax {
@@ -516,6 +517,7 @@ pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> O
             let p01 = c[2].unwrap_or_else(|| c[0].unwrap() + c[3].unwrap() - c[1].unwrap());
             let p11 = c[3].unwrap_or_else(|| c[1].unwrap() + c[2].unwrap() - c[0].unwrap());
             let v = sample_square(img, &[p00, p10, p11, p01]);
+            levels.insert((i, j), v);
             if square_light(g.light_even, i, j) {
                 light.push(v);
             } else {
@@ -529,8 +531,41 @@ pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> O
     let light_level = median(&mut light.clone());
     let dark_level = median(&mut dark.clone());
     let mid = 0.5 * (light_level + dark_level);
-    let mismatches =
-        light.iter().filter(|&&v| v <= mid).count() + dark.iter().filter(|&&v| v >= mid).count();
+    let contrast = light_level - dark_level;
+    // Each square is judged against its edge neighbours (the other colour) where it has any:
+    // a smooth brightness field over the board (the flank of a glare blob, uneven light)
+    // then cancels, and the square keeps its own contrast. Squares whose neighbours are
+    // about as bright as they are (a glare's saturated core) carry no colour and are left
+    // out; at most a third of the squares may be so.
+    let (mut light, mut dark) = (Vec::new(), Vec::new());
+    let (mut mismatches, mut washed) = (0, 0);
+    for (&(i, j), &v) in &levels {
+        let is_light = square_light(g.light_even, i, j);
+        let nbs: Vec<f64> = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+            .iter()
+            .filter_map(|(di, dj)| levels.get(&(i + di, j + dj)).copied())
+            .collect();
+        let level = if nbs.is_empty() {
+            v
+        } else {
+            let local = v - nbs.iter().sum::<f64>() / nbs.len() as f64;
+            if local.abs() < 0.3 * contrast {
+                washed += 1;
+                continue;
+            }
+            mid + 0.5 * local
+        };
+        if is_light {
+            mismatches += (level <= mid) as usize;
+            light.push(level);
+        } else {
+            mismatches += (level >= mid) as usize;
+            dark.push(level);
+        }
+    }
+    if light.is_empty() || dark.is_empty() || 3 * washed > levels.len() {
+        return None;
+    }
     // Small grids: spread over every square touching the grid too (centres extrapolated half
     // a step where corners are missing): a random texture whose cells alternate around a few
     // corners is caught by the squares around them. Larger grids have enough inner squares,
@@ -581,6 +616,8 @@ pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> O
         d.sort_by(|a, b| a.total_cmp(b));
         d[((d.len() as f64 * 0.9).ceil() as usize).clamp(1, d.len()) - 1]
     };
+    let light_level = median(&mut light.clone());
+    let dark_level = median(&mut dark.clone());
     Some(SquareCheck {
         squares: light.len() + dark.len(),
         mismatches,

@@ -687,15 +687,22 @@ fn judge(
             // what they should be: an occluder or a foreign edge inside the window raises the
             // residual and pulls the two estimates apart (clean corners: residual ~0.03 of the
             // half-contrast, estimates within 0.08 px; corners next to an occluder: >= 0.28).
+            //
+            // The check's model has a brightness ramp: on the flank of a glare blob the squares
+            // ride on a steep slope, which is no foreign edge. Gradient orthogonality reads the
+            // ramp's gradients as edge evidence and shifts the corner, so where the ramp is
+            // strong (over a square it changes by more than 10% of the half-contrast) the
+            // model's position is the one kept. Corners whose window clips to white under the
+            // glare's core fit no ramp and are dropped by the residual.
             RefineMethod::GradientOrthogonality => refine_corner(full, start, u, v, &rp, &reach)
-                .filter(|c| {
-                    fit_corner_model(full, *c, u, v, &reach.capped(0.6), 1.0).is_some_and(|m| {
-                        m.rel_residual <= o.max_model_residual
-                            && (m.pos - c).norm() <= o.max_refine_disagreement_px
-                    })
+                .and_then(|c| {
+                    let m = fit_corner_model(full, c, u, v, &reach.capped(0.6), 1.0, true)?;
+                    (m.rel_residual <= o.max_model_residual
+                        && (m.pos - c).norm() <= o.max_refine_disagreement_px)
+                        .then_some(if m.rel_ramp > 0.1 { m.pos } else { c })
                 }),
             RefineMethod::ModelFit => {
-                fit_corner_model(full, start, u, v, &reach.capped(o.model_extent), 1.5)
+                fit_corner_model(full, start, u, v, &reach.capped(o.model_extent), 1.5, false)
                     .filter(|m| m.rel_residual <= o.max_model_residual)
                     .map(|m| m.pos)
             }

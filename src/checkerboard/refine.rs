@@ -203,6 +203,9 @@ pub(crate) struct ModelFit {
     pub pos: Vector2<f64>,
     /// RMS residual over the fitted pixels, in units of the half-contrast `|h|`.
     pub rel_residual: f64,
+    /// Change of the fitted brightness ramp over one square (lattice step), in units of the
+    /// half-contrast; 0 when the fit has no ramp.
+    pub rel_ramp: f64,
 }
 
 /// erf by Abramowitz and Stegun 7.1.26 (|error| < 1.5e-7): std has no stable `erf`.
@@ -221,6 +224,10 @@ fn erf(x: f64) -> f64 {
 /// (free angles) and s is the edge blur. All pixels within `reach` of the start take part, so
 /// the window follows perspective and stays inside the four squares around the corner. Using every pixel, not only the edge
 /// gradients, is what makes it the better estimator on grainy LiDAR intensity images.
+///
+/// With `ramp`, the model also has a linear brightness ramp gx (x - x0) + gy (y - y0): the
+/// flank of a specular highlight (or uneven light) across the window, which the plain model
+/// can only absorb as residual and as a shifted corner.
 pub(crate) fn fit_corner_model(
     img: &Plane,
     start: Vector2<f64>,
@@ -228,6 +235,7 @@ pub(crate) fn fit_corner_model(
     v: Vector2<f64>,
     reach: &Reach,
     sigma0: f64,
+    ramp: bool,
 ) -> Option<ModelFit> {
     let m = Matrix2::from_columns(&[u, v]);
     let minv = m.try_inverse()?;
@@ -271,7 +279,8 @@ pub(crate) fn fit_corner_model(
         return None;
     }
     let mean = pix.iter().map(|p| p.1).sum::<f64>() / pix.len() as f64;
-    // Parameters: cx, cy, theta1, theta2, m, h, s.
+    // Parameters: cx, cy, theta1, theta2, m, h, s, gx, gy (the ramp about `start`, per
+    // pixel; held at 0 without `ramp`).
     let mut p = [
         start.x,
         start.y,
@@ -280,6 +289,8 @@ pub(crate) fn fit_corner_model(
         mean,
         0.0,
         sigma0,
+        0.0,
+        0.0,
     ];
     {
         let (num, den) = pix.iter().fold((0.0, 0.0), |(n, d), (q, val)| {
@@ -288,24 +299,28 @@ pub(crate) fn fit_corner_model(
         });
         p[5] = if den > 0.0 { num / den } else { 0.0 };
     }
-    let cost = |p: &[f64; 7]| -> f64 {
+    let predict = |p: &[f64; 9], q: &Vector2<f64>, e: f64| {
+        p[4] + p[5] * e + p[7] * (q.x - start.x) + p[8] * (q.y - start.y)
+    };
+    let cost = |p: &[f64; 9]| -> f64 {
         pix.iter()
             .map(|(q, val)| {
                 let (e, _) = model_terms(p, q);
-                (val - p[4] - p[5] * e).powi(2)
+                (val - predict(p, q, e)).powi(2)
             })
             .sum()
     };
+    let np_used = if ramp { 9 } else { 7 };
     let mut c = cost(&p);
     let mut lambda = 1e-3;
     for _ in 0..30 {
-        let mut jtj = nalgebra::SMatrix::<f64, 7, 7>::zeros();
-        let mut jtr = nalgebra::SVector::<f64, 7>::zeros();
+        let mut jtj = nalgebra::SMatrix::<f64, 9, 9>::zeros();
+        let mut jtr = nalgebra::SVector::<f64, 9>::zeros();
         for (q, val) in &pix {
             let (e, g) = model_terms(&p, q);
-            let r = val - p[4] - p[5] * e;
+            let r = val - predict(&p, q, e);
             // g = [de/dcx, de/dcy, de/dth1, de/dth2, de/ds]
-            let j = nalgebra::SVector::<f64, 7>::from([
+            let j = nalgebra::SVector::<f64, 9>::from([
                 p[5] * g[0],
                 p[5] * g[1],
                 p[5] * g[2],
@@ -313,6 +328,8 @@ pub(crate) fn fit_corner_model(
                 1.0,
                 e,
                 p[5] * g[4],
+                if ramp { q.x - start.x } else { 0.0 },
+                if ramp { q.y - start.y } else { 0.0 },
             ]);
             jtj += j * j.transpose();
             jtr += j * r;
@@ -320,15 +337,19 @@ pub(crate) fn fit_corner_model(
         let mut improved = false;
         for _ in 0..6 {
             let mut a = jtj;
-            for k in 0..7 {
+            for k in 0..9 {
                 a[(k, k)] *= 1.0 + lambda;
                 a[(k, k)] += 1e-12;
+            }
+            // Without the ramp its two unknowns are pinned (identity rows, zero right side).
+            for k in np_used..9 {
+                a[(k, k)] = 1.0;
             }
             let Some(delta) = a.lu().solve(&jtr) else {
                 break;
             };
             let mut np = p;
-            for k in 0..7 {
+            for k in 0..np_used {
                 np[k] += delta[k];
             }
             np[6] = np[6].clamp(0.3, 0.5 * step.max(1.0));
@@ -354,7 +375,7 @@ pub(crate) fn fit_corner_model(
 }
 
 fn finish_fit(
-    p: &[f64; 7],
+    p: &[f64; 9],
     cost: f64,
     n: usize,
     start: Vector2<f64>,
@@ -371,12 +392,13 @@ fn finish_fit(
     Some(ModelFit {
         pos,
         rel_residual: (cost / n as f64).sqrt() / h,
+        rel_ramp: p[7].hypot(p[8]) * step / h,
     })
 }
 
 /// erf(d1/s') erf(d2/s') at q and its derivatives with respect to cx, cy, theta1, theta2, s.
 #[inline]
-fn model_terms(p: &[f64; 7], q: &Vector2<f64>) -> (f64, [f64; 5]) {
+fn model_terms(p: &[f64; 9], q: &Vector2<f64>) -> (f64, [f64; 5]) {
     let (dx, dy) = (q.x - p[0], q.y - p[1]);
     let (s1, c1) = p[2].sin_cos();
     let (s2, c2) = p[3].sin_cos();

@@ -10,6 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+pub(crate) use crate::sim::photo::{Glare, Hand};
+
 pub(crate) type GrayF32 = ImageBuffer<Luma<f32>, Vec<f32>>;
 
 /// A projection from the sensor frame (x right, y down, z forward) to pixels and back.
@@ -541,6 +543,12 @@ pub(crate) struct CameraScene {
     pub noise_sigma: f64,
     /// Gaussian blur (pixels) of the rendered scene before the noise: defocus, motion.
     pub blur_sigma: f64,
+    /// Specular highlights on the boards' print (added before the occluders, clipped at 1).
+    pub glare: Vec<Glare>,
+    /// Hands holding the boards, drawn in front of everything (grey: the skin tone's luma).
+    pub hands: Vec<Hand>,
+    /// JPEG round trip at this quality after the noise (the image is quantised to 8 bits).
+    pub jpeg_quality: Option<u8>,
 }
 
 /// A room-like background: wall with a gradient and floor with tile lines.
@@ -588,18 +596,99 @@ pub(crate) fn render_camera(
     for p in &scene.clutter {
         p.draw(&mut img, w, h);
     }
+    let mut on_board = vec![0f32; w * h];
     for pb in &scene.boards {
-        draw_board(&mut img, cam, pb);
+        draw_board(&mut img, &mut on_board, cam, pb);
+    }
+    for g in &scene.glare {
+        for (k, v) in img.iter_mut().enumerate() {
+            if on_board[k] > 0.0 {
+                let add = g.at((k % w) as f64, (k / w) as f64) * on_board[k] as f64;
+                *v = (*v as f64 + add).min(1.0) as f32;
+            }
+        }
     }
     for p in &scene.occluders {
         p.draw(&mut img, w, h);
     }
+    crate::sim::photo::paint_hands(&scene.hands, w as u32, h as u32, |u, v, c, cov| {
+        let luma = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2];
+        let o = &mut img[v as usize * w + u as usize];
+        *o = (*o as f64 * (1.0 - cov) + luma * cov) as f32;
+    });
     if scene.blur_sigma > 0.0 {
         let sharp =
             ImageBuffer::<Luma<f32>, _>::from_raw(w as u32, h as u32, img).expect("size matches");
         img = imageproc::filter::gaussian_blur_f32(&sharp, scene.blur_sigma as f32).into_raw();
     }
-    finish(img, w, h, scene.noise_sigma, rng)
+    let out = finish(img, w, h, scene.noise_sigma, rng);
+    match scene.jpeg_quality {
+        None => out,
+        Some(q) => {
+            let grey = image::GrayImage::from_fn(w as u32, h as u32, |u, v| {
+                Luma([(out.get_pixel(u, v)[0] * 255.0).round().clamp(0.0, 255.0) as u8])
+            });
+            let back = crate::sim::photo::jpeg_round_trip_gray(&grey, q).expect("in-memory JPEG");
+            ImageBuffer::from_fn(w as u32, h as u32, |u, v| {
+                Luma([back.get_pixel(u, v)[0] as f32 / 255.0])
+            })
+        }
+    }
+}
+
+/// The image quadrilateral of a board's outer edge (corners in order round the board).
+pub(crate) fn outer_quad(pb: &PlacedBoard, proj: &dyn Projector) -> Option<[Vector2<f64>; 4]> {
+    let b = &pb.board;
+    let e = b.square_m * b.outer_frac + b.surround_m();
+    let (x0, x1) = (-e, (b.cols - 1) as f64 * b.square_m + e);
+    let (y0, y1) = (-e, (b.rows - 1) as f64 * b.square_m + e);
+    let p = |x: f64, y: f64| proj.project(&(pb.sensor_from_board * Point3::new(x, y, 0.0)).coords);
+    Some([p(x0, y0)?, p(x1, y0)?, p(x1, y1)?, p(x0, y1)?])
+}
+
+/// A glare blob over part of the board (see [`Glare::random_on`]).
+pub(crate) fn glare_on(rng: &mut ChaCha8Rng, pb: &PlacedBoard, proj: &dyn Projector) -> Glare {
+    let quad = outer_quad(pb, proj).expect("board in front of the camera");
+    let s = pb.square_px(proj, pb.board.cols as i32 / 2, pb.board.rows as i32 / 2);
+    Glare::random_on(rng, &quad, s)
+}
+
+/// `n` hands gripping the board's outer edge at random places (a finger is 18 mm wide; the
+/// thumb reaches `reach_m` past the edge onto the board).
+pub(crate) fn hands_on(
+    rng: &mut ChaCha8Rng,
+    pb: &PlacedBoard,
+    proj: &dyn Projector,
+    n: usize,
+    reach_m: (f64, f64),
+) -> Vec<Hand> {
+    let b = &pb.board;
+    let e = b.square_m * b.outer_frac + b.surround_m();
+    let (x0, x1) = (-e, (b.cols - 1) as f64 * b.square_m + e);
+    let (y0, y1) = (-e, (b.rows - 1) as f64 * b.square_m + e);
+    let p = |x: f64, y: f64| {
+        proj.project(&(pb.sensor_from_board * Point3::new(x, y, 0.0)).coords)
+            .expect("board in front of the camera")
+    };
+    let first_side = rng.random_range(0..4);
+    (0..n)
+        .map(|k| {
+            let t = rng.random_range(0.2..0.8);
+            // Board-plane point on the edge and the inward unit vector there.
+            let (bx, by, ix, iy) = match (first_side + 2 * k + k / 2) % 4 {
+                0 => (x0 + t * (x1 - x0), y0, 0.0, 1.0),
+                1 => (x1, y0 + t * (y1 - y0), -1.0, 0.0),
+                2 => (x0 + t * (x1 - x0), y1, 0.0, -1.0),
+                _ => (x0, y0 + t * (y1 - y0), 1.0, 0.0),
+            };
+            let edge = p(bx, by);
+            let inward = p(bx + 0.01 * ix, by + 0.01 * iy) - edge;
+            let finger_px = (p(bx + 0.018 * iy, by + 0.018 * ix) - edge).norm();
+            let reach_m = rng.random_range(reach_m.0..reach_m.1);
+            let reach_px = (p(bx + reach_m * ix, by + reach_m * iy) - edge).norm();
+            Hand::gripping(rng, edge, inward, finger_px, reach_px)
+        })
+        .collect()
 }
 
 fn finish(mut img: Vec<f32>, w: usize, h: usize, sigma: f64, rng: &mut ChaCha8Rng) -> GrayF32 {
@@ -612,7 +701,8 @@ fn finish(mut img: Vec<f32>, w: usize, h: usize, sigma: f64, rng: &mut ChaCha8Rn
     ImageBuffer::from_raw(w as u32, h as u32, img).expect("size matches")
 }
 
-fn draw_board(img: &mut [f32], proj: &dyn Projector, pb: &PlacedBoard) {
+/// Draws a board; `on_board` gets each pixel's coverage by the board (for glare).
+fn draw_board(img: &mut [f32], on_board: &mut [f32], proj: &dyn Projector, pb: &PlacedBoard) {
     let (w, _) = proj.size();
     let Some((x0, y0, x1, y1)) = pb.bbox(proj) else {
         return;
@@ -632,23 +722,27 @@ fn draw_board(img: &mut [f32], proj: &dyn Projector, pb: &PlacedBoard) {
                 .map(|&(dx, dy)| pb.sample_ray(&proj.ray(xf + dx, yf + dy)))
                 .collect();
             let bg = img[y * w + x] as f64;
-            let value = if ids.iter().all(|s| s.0 == ids[0].0) {
+            let (value, cover) = if ids.iter().all(|s| s.0 == ids[0].0) {
                 match ids[0].1 {
-                    Some(v) => v,
+                    Some(v) => (v, 1.0),
                     None => continue,
                 }
             } else {
                 let mut acc = 0.0;
+                let mut hits = 0;
                 for sy in 0..4 {
                     for sx in 0..4 {
                         let u = xf + (sx as f64 + 0.5) / 4.0 - 0.5;
                         let v = yf + (sy as f64 + 0.5) / 4.0 - 0.5;
-                        acc += pb.sample_ray(&proj.ray(u, v)).1.unwrap_or(bg);
+                        let s = pb.sample_ray(&proj.ray(u, v)).1;
+                        hits += s.is_some() as usize;
+                        acc += s.unwrap_or(bg);
                     }
                 }
-                acc / 16.0
+                (acc / 16.0, hits as f32 / 16.0)
             };
             img[y * w + x] = value as f32;
+            on_board[y * w + x] = on_board[y * w + x].max(cover);
         }
     }
 }

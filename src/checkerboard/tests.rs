@@ -1039,3 +1039,177 @@ fn boards_as_printed_are_found_whole_and_placed() {
         }
     }
 }
+
+/// What a photo adds to a render, for [`photo_case`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PhotoEffects {
+    glare: bool,
+    jpeg_quality: Option<u8>,
+    hands: usize,
+}
+
+const CLEAN: PhotoEffects = PhotoEffects {
+    glare: false,
+    jpeg_quality: None,
+    hands: 0,
+};
+
+/// Outcome of one photo-like render against the truth.
+#[derive(Debug)]
+struct PhotoOutcome {
+    eval: Option<Eval>,
+    /// Corners that must be found: a square inside the image, no glare clipping within a
+    /// square of them, no hand within 0.8 square.
+    must_find: Vec<(i32, i32)>,
+    missed: Vec<(i32, i32)>,
+    /// Corners under the glare (some clipping within a square) and those of them reported.
+    under_glare: usize,
+    reported_under_glare: usize,
+}
+
+/// A hand-held board at 0.9-2 m before the rig camera, mildly tilted, blurred by 1 px and
+/// noisy, with the given effects (same pose and clutter for every effect set of one seed).
+fn photo_case(seed: u64, fx: PhotoEffects) -> PhotoOutcome {
+    let cam = DistortedPinhole::rig_camera();
+    let board = BoardModel {
+        margin_m: 0.03,
+        ..BoardModel::paper(0.08, 0.85)
+    };
+    let mut rng = rng(seed);
+    let pose = loop {
+        let pose = board_pose(&mut rng, &board, (0.9, 2.0), (0.3, 0.2), 0.5, 0.6);
+        let pb = PlacedBoard {
+            board,
+            sensor_from_board: pose,
+        };
+        if board_inside(&pb, &cam, 150.0) {
+            break pose;
+        }
+    };
+    let pb = PlacedBoard {
+        board,
+        sensor_from_board: pose,
+    };
+    let mut effects_rng = super::test_support::rng(seed ^ 0x9e37_79b9);
+    let glare = glare_on(&mut effects_rng, &pb, &cam);
+    let hands = hands_on(&mut effects_rng, &pb, &cam, 2, (0.03, 0.11));
+    let scene = CameraScene {
+        boards: vec![pb],
+        clutter: clutter(&mut rng, cam.w, cam.h, 15),
+        noise_sigma: 2.0 / 255.0,
+        blur_sigma: 0.8,
+        glare: if fx.glare { vec![glare] } else { vec![] },
+        hands: hands.iter().take(fx.hands).cloned().collect(),
+        jpeg_quality: fx.jpeg_quality,
+        ..Default::default()
+    };
+    let scene = without_clutter_on(scene, &pb, &cam);
+    let img = render_camera(&cam, &scene, &mut rng);
+    let truth = pb.truth(&cam);
+    let (w, h) = (cam.w as f64, cam.h as f64);
+    let clipped_near = |ij: (i32, i32), p: &Vector2<f64>| {
+        if !fx.glare {
+            return false;
+        }
+        let s = pb.square_px(&cam, ij.0, ij.1);
+        (-4..=4).any(|a| {
+            (-4..=4).any(|b| {
+                let q = p + Vector2::new(a as f64, b as f64) * (s / 4.0);
+                board.light + glare.at(q.x, q.y) >= 1.0
+            })
+        })
+    };
+    let mut must_find = Vec::new();
+    let mut under = Vec::new();
+    for (ij, p) in &truth {
+        let s = pb.square_px(&cam, ij.0, ij.1);
+        let hidden = scene.hands.iter().any(|hd| hd.near(p, 0.8 * s));
+        let clipped = clipped_near(*ij, p);
+        if clipped {
+            under.push(*ij);
+        }
+        if !hidden && !clipped && p.x > s && p.y > s && p.x < w - 1.0 - s && p.y < h - 1.0 - s
+        {
+            must_find.push(*ij);
+        }
+    }
+    let eval = detect_checkerboard(&img, &BOARD, &DetectOptions::camera())
+        .ok()
+        .map(|d| evaluate(&d, &truth));
+    let missed = match &eval {
+        Some(e) => must_find
+            .iter()
+            .filter(|t| !e.found.contains(t))
+            .copied()
+            .collect(),
+        None => must_find.clone(),
+    };
+    let reported_under_glare = eval
+        .as_ref()
+        .map_or(0, |e| e.found.iter().filter(|t| under.contains(t)).count());
+    PhotoOutcome {
+        eval,
+        must_find,
+        missed,
+        under_glare: under.len(),
+        reported_under_glare,
+    }
+}
+
+#[test]
+#[ignore = "measurement: prints the detector's figures on photo-like renders"]
+fn photo_effects_survey() {
+    let sets = [
+        ("clean", CLEAN),
+        (
+            "glare",
+            PhotoEffects {
+                glare: true,
+                ..CLEAN
+            },
+        ),
+        (
+            "jpeg 75",
+            PhotoEffects {
+                jpeg_quality: Some(75),
+                ..CLEAN
+            },
+        ),
+        ("hands", PhotoEffects { hands: 2, ..CLEAN }),
+        (
+            "all",
+            PhotoEffects {
+                glare: true,
+                jpeg_quality: Some(75),
+                hands: 2,
+            },
+        ),
+    ];
+    for (name, fx) in sets {
+        let (mut found, mut sq, mut n, mut max, mut missed, mut must, mut falses) =
+            (0, 0.0, 0usize, 0f64, 0, 0, 0);
+        let (mut under, mut rep_under) = (0, 0);
+        let seeds = 700..712u64;
+        for seed in seeds.clone() {
+            let o = photo_case(seed, fx);
+            must += o.must_find.len();
+            missed += o.missed.len();
+            under += o.under_glare;
+            rep_under += o.reported_under_glare;
+            if let Some(e) = &o.eval {
+                found += 1;
+                sq += e.rms_px * e.rms_px * e.found.len() as f64;
+                n += e.found.len();
+                max = max.max(e.max_px);
+                falses += e.false_corners;
+            }
+            eprintln!("  {name} seed {seed}: {:?} missed {:?}", o.eval.as_ref().map(|e| (e.found.len(), e.rms_px, e.max_px, e.false_corners)), o.missed);
+        }
+        eprintln!(
+            "{name}: detected {found}/{}, corners {n}, rms {:.4} px, max {:.4} px, false {falses}, missed {missed}/{must}, under glare reported {rep_under}/{under}",
+            seeds.count(),
+            (sq / n.max(1) as f64).sqrt(),
+            max
+        );
+    }
+}

@@ -60,9 +60,16 @@ pub fn run_sim_checkerboard(
 }
 
 /// `lidarcam sim intrinsics`.
-pub fn run_sim_intrinsics(views: usize, seed: u64, out: PathBuf) -> Result<()> {
+pub fn run_sim_intrinsics(
+    views: usize,
+    seed: u64,
+    out: PathBuf,
+    photo: lidarcam::sim::checkerboard::PhotoOptions,
+) -> Result<()> {
     let start = Instant::now();
-    let (images, truth) = lidarcam::sim::checkerboard::simulate_intrinsics_views(views, seed);
+    let (images, truth) =
+        lidarcam::sim::checkerboard::simulate_intrinsics_views_with(views, seed, &photo)
+            .map_err(|e| anyhow!(e))?;
     lidarcam::sim::checkerboard::write_intrinsics_views(&images, &truth, &out)
         .map_err(|e| anyhow!(e))?;
     println!(
@@ -169,7 +176,7 @@ pub fn run_calibrate_intrinsics(
             })
             .unzip();
         views.push(IntrinsicsView { object, pixels });
-        used.push(path.display().to_string());
+        used.push(path.clone());
     }
     for (path, why) in &skipped {
         eprintln!("skipped {path}: {why}");
@@ -210,6 +217,14 @@ pub fn run_calibrate_intrinsics(
             v["principal_point_error_px"] = (k.cx - t.intrinsics.cx)
                 .hypot(k.cy - t.intrinsics.cy)
                 .into();
+            let d: Vec<f64> = (0..5)
+                .map(|i| k.distortion[i] - t.intrinsics.distortion[i])
+                .collect();
+            v["distortion_error"] = d.into();
+            if let Some((rms, max)) = corner_errors(t, w, h, &used, &views) {
+                v["corner_error_rms_px"] = rms.into();
+                v["corner_error_max_px"] = max.into();
+            }
         }
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
@@ -231,14 +246,65 @@ pub fn run_calibrate_intrinsics(
         println!("  reprojection RMS {:.3} px; {seconds:.2} s", fit.rms_px);
         if let Some(t) = &truth {
             println!(
-                "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px",
+                "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px  k1 {:+.5}",
                 100.0 * (k.fx - t.intrinsics.fx) / t.intrinsics.fx,
                 100.0 * (k.fy - t.intrinsics.fy) / t.intrinsics.fy,
-                (k.cx - t.intrinsics.cx).hypot(k.cy - t.intrinsics.cy)
+                (k.cx - t.intrinsics.cx).hypot(k.cy - t.intrinsics.cy),
+                k.distortion[0] - t.intrinsics.distortion[0]
             );
+            if let Some((rms, max)) = corner_errors(t, w, h, &used, &views) {
+                println!("  corners against the truth: RMS {rms:.3} px, max {max:.3} px");
+            }
         }
     }
     Ok(())
+}
+
+/// RMS and largest distance of the used views' corners from the true projection of the
+/// nearest board corner (squares are tens of pixels, so the nearest is the right one for any
+/// corner the detector may report). None when no used image is named in the truth.
+fn corner_errors(
+    truth: &lidarcam::sim::checkerboard::IntrinsicsTruth,
+    w: u32,
+    h: u32,
+    used: &[PathBuf],
+    views: &[IntrinsicsView],
+) -> Option<(f64, f64)> {
+    let cam = PinholeCamera::new(w, h, truth.intrinsics);
+    let b = &truth.board;
+    let mut errors = Vec::new();
+    for (path, view) in used.iter().zip(views) {
+        let name = path.file_name()?;
+        let Some(vt) = truth
+            .views
+            .iter()
+            .find(|v| std::path::Path::new(&v.image).file_name() == Some(name))
+        else {
+            continue;
+        };
+        let pose = vt.camera_from_board.to_pose().ok()?;
+        let projected: Vec<nalgebra::Point2<f64>> = (0..b.inner_rows)
+            .flat_map(|j| (0..b.inner_cols).map(move |i| (i, j)))
+            .filter_map(|(i, j)| {
+                cam.project(
+                    &(pose
+                        * nalgebra::Point3::new(i as f64 * b.square_m, j as f64 * b.square_m, 0.0)),
+                )
+            })
+            .collect();
+        for p in &view.pixels {
+            let e = projected
+                .iter()
+                .map(|q| (q - p).norm())
+                .fold(f64::INFINITY, f64::min);
+            errors.push(e);
+        }
+    }
+    if errors.is_empty() {
+        return None;
+    }
+    let max = errors.iter().copied().fold(0.0, f64::max);
+    Some((lidarcam::geometry::rms(errors.iter().copied()), max))
 }
 
 /// One shot's files: frames merged into one cloud, and the image.

@@ -581,6 +581,28 @@ pub fn write_shot(shot: &CheckerboardShot, dir: &Path) -> Result<(), String> {
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
+/// What real photos add to `sim intrinsics` views (see [`crate::sim::photo`]). The default is
+/// none: the clean renders every recorded figure was measured on; photo-like sets are asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct PhotoOptions {
+    /// A specular highlight over part of the board in every view (`--glare`).
+    #[serde(default)]
+    pub glare: bool,
+    /// JPEG round trip at this quality, 1-100 (`--jpeg-quality Q`); the images are still
+    /// written as PNG, holding the decoded JPEG's pixels.
+    #[serde(default)]
+    pub jpeg_quality: Option<u8>,
+    /// Two hands holding the board by its edges in every view (`--hands`).
+    #[serde(default)]
+    pub hands: bool,
+}
+
+impl PhotoOptions {
+    fn any(&self) -> bool {
+        self.glare || self.hands || self.jpeg_quality.is_some()
+    }
+}
+
 /// The truth of `sim intrinsics`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IntrinsicsTruth {
@@ -589,6 +611,9 @@ pub struct IntrinsicsTruth {
     pub height: u32,
     pub intrinsics: Intrinsics,
     pub board: CheckerboardSpec,
+    /// The photo effects the views were rendered with.
+    #[serde(default)]
+    pub photo: PhotoOptions,
     #[serde(rename = "view")]
     pub views: Vec<IntrinsicsViewTruth>,
 }
@@ -605,7 +630,20 @@ pub struct IntrinsicsViewTruth {
 /// distortion shows most). Close, tilted views are what pins the focal length down: at 1-3 m
 /// this small board leaves about 0.3% of spread in f from 10 views.
 pub fn simulate_intrinsics_views(views: usize, seed: u64) -> (Vec<RgbImage>, IntrinsicsTruth) {
+    simulate_intrinsics_views_with(views, seed, &PhotoOptions::default())
+        .expect("no JPEG round trip, nothing to fail")
+}
+
+/// [`simulate_intrinsics_views`] with photo effects. The effects draw from their own RNG, so
+/// a seed gives the same board poses with and without them. Fails only if the in-memory JPEG
+/// round trip does.
+pub fn simulate_intrinsics_views_with(
+    views: usize,
+    seed: u64,
+    photo: &PhotoOptions,
+) -> Result<(Vec<RgbImage>, IntrinsicsTruth), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut photo_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7068_6f74_6f5f_6678);
     let cam = checkerboard_camera();
     let board = CheckerboardSpec::default();
     let base_from_camera = nominal_camera();
@@ -668,7 +706,11 @@ pub fn simulate_intrinsics_views(views: usize, seed: u64) -> (Vec<RgbImage>, Int
             gain: rng.random_range(0.85..1.1),
             adaptive: true,
         };
-        images.push(render(&scene, &cam, &base_from_camera, &options, &mut rng));
+        let mut img = render(&scene, &cam, &base_from_camera, &options, &mut rng);
+        if photo.any() {
+            img = photo_effects(img, &cam, &camera_from_board, &board, photo, &mut photo_rng)?;
+        }
+        images.push(img);
         truths.push(IntrinsicsViewTruth {
             image: format!("images/{k:02}.png"),
             camera_from_board: PoseRecord::from(&camera_from_board),
@@ -680,9 +722,89 @@ pub fn simulate_intrinsics_views(views: usize, seed: u64) -> (Vec<RgbImage>, Int
         height: cam.height,
         intrinsics: cam.intrinsics,
         board,
+        photo: *photo,
         views: truths,
     };
-    (images, truth)
+    Ok((images, truth))
+}
+
+/// Glare over the board, two hands at its edges (a finger 18 mm wide, the thumb 3-11 cm past
+/// the edge: past 8 cm it covers the outer squares of a corner), then the JPEG round trip.
+fn photo_effects(
+    mut img: RgbImage,
+    cam: &PinholeCamera,
+    camera_from_board: &Pose3,
+    board: &CheckerboardSpec,
+    photo: &PhotoOptions,
+    rng: &mut ChaCha8Rng,
+) -> Result<RgbImage, String> {
+    use crate::sim::photo::{Glare, Hand, apply_rgb, jpeg_round_trip_rgb};
+    let px = |x: f64, y: f64| {
+        cam.project(&(camera_from_board * Point3::new(x, y, 0.0)))
+            .map(|p| nalgebra::Vector2::new(p.x, p.y))
+    };
+    let o = outline(board);
+    let quad = o.map(|c| px(c.x, c.y).unwrap_or_else(nalgebra::Vector2::zeros));
+    let s = board.square_m;
+    let (ci, cj) = (
+        (board.inner_cols / 2) as f64 * s,
+        (board.inner_rows / 2) as f64 * s,
+    );
+    let square_px = match (px(ci, cj), px(ci + s, cj), px(ci, cj + s)) {
+        (Some(a), Some(b), Some(c)) => (b - a).norm().min((c - a).norm()),
+        _ => 20.0,
+    };
+    // The board's outline in the image, densely (lens distortion bends its sides).
+    let mut ring = Vec::new();
+    for k in 0..4 {
+        let (a, b) = (o[k], o[(k + 1) % 4]);
+        for t in 0..32 {
+            let q = a + (b - a) * (t as f64 / 32.0);
+            ring.extend(px(q.x, q.y));
+        }
+    }
+    let on_board = |u: u32, v: u32| {
+        let (x, y) = (u as f64, v as f64);
+        let mut inside = false;
+        for k in 0..ring.len() {
+            let (a, b) = (ring[k], ring[(k + 1) % ring.len()]);
+            if (a.y > y) != (b.y > y) && x < a.x + (y - a.y) / (b.y - a.y) * (b.x - a.x) {
+                inside = !inside;
+            }
+        }
+        inside
+    };
+    let glare = Glare::random_on(rng, &quad, square_px);
+    let mut hands = Vec::new();
+    let first_side = rng.random_range(0..4usize);
+    for k in 0..2 {
+        let t = rng.random_range(0.2..0.8);
+        let side = (first_side + 2 * k) % 4;
+        let (a, b) = (o[side], o[(side + 1) % 4]);
+        let edge = a + (b - a) * t;
+        let centre = (o[0].coords + o[2].coords) / 2.0;
+        let inward = (centre - edge.coords).normalize();
+        let reach_m = rng.random_range(0.03..0.11);
+        let along = (b - a).normalize();
+        if let (Some(e), Some(i), Some(f), Some(r)) = (
+            px(edge.x, edge.y),
+            px(edge.x + 0.01 * inward.x, edge.y + 0.01 * inward.y),
+            px(edge.x + 0.018 * along.x, edge.y + 0.018 * along.y),
+            px(edge.x + reach_m * inward.x, edge.y + reach_m * inward.y),
+        ) {
+            hands.push(Hand::gripping(rng, e, i - e, (f - e).norm(), (r - e).norm()));
+        }
+    }
+    apply_rgb(
+        &mut img,
+        photo.glare.then_some(&glare),
+        on_board,
+        if photo.hands { &hands } else { &[] },
+    );
+    match photo.jpeg_quality {
+        Some(q) => jpeg_round_trip_rgb(&img, q),
+        None => Ok(img),
+    }
 }
 
 /// Writes `DIR/images/NN.png` and `DIR/truth.toml`.

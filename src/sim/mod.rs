@@ -12,7 +12,8 @@
 //! - [`vboard_log`]: a V-board carried from pose to pose, as an MCAP log with its truth;
 //! - [`drive`]: a drive past known objects, written as an MCAP log with its truth;
 //! - [`contours`]: views with exact contour labels and instance masks, for the contour detector;
-//! - [`live`]: the robot track that live emulators of one world share.
+//! - [`live`]: the robot track that live emulators of one world share;
+//! - [`photo`]: what real photos add to a render: glare, hands holding the board, JPEG.
 
 pub mod camera;
 pub mod checkerboard;
@@ -21,6 +22,7 @@ pub mod drive;
 pub mod lidar;
 pub mod lidar3d;
 pub mod live;
+pub mod photo;
 pub mod scene;
 pub mod vboard;
 pub mod vboard_log;
