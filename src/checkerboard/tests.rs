@@ -1128,8 +1128,7 @@ fn photo_case(seed: u64, fx: PhotoEffects) -> PhotoOutcome {
         if clipped {
             under.push(*ij);
         }
-        if !hidden && !clipped && p.x > s && p.y > s && p.x < w - 1.0 - s && p.y < h - 1.0 - s
-        {
+        if !hidden && !clipped && p.x > s && p.y > s && p.x < w - 1.0 - s && p.y < h - 1.0 - s {
             must_find.push(*ij);
         }
     }
@@ -1203,7 +1202,13 @@ fn photo_effects_survey() {
                 max = max.max(e.max_px);
                 falses += e.false_corners;
             }
-            eprintln!("  {name} seed {seed}: {:?} missed {:?}", o.eval.as_ref().map(|e| (e.found.len(), e.rms_px, e.max_px, e.false_corners)), o.missed);
+            eprintln!(
+                "  {name} seed {seed}: {:?} missed {:?}",
+                o.eval
+                    .as_ref()
+                    .map(|e| (e.found.len(), e.rms_px, e.max_px, e.false_corners)),
+                o.missed
+            );
         }
         eprintln!(
             "{name}: detected {found}/{}, corners {n}, rms {:.4} px, max {:.4} px, false {falses}, missed {missed}/{must}, under glare reported {rep_under}/{under}",
@@ -1212,4 +1217,83 @@ fn photo_effects_survey() {
             max
         );
     }
+}
+
+/// Summary of [`photo_case`] over seeds: corners found, their RMS and largest error (px).
+fn photo_summary(seeds: std::ops::Range<u64>, fx: PhotoEffects, what: &str) -> (usize, f64, f64) {
+    let (mut n, mut sq, mut max) = (0usize, 0.0, 0f64);
+    for seed in seeds {
+        let o = photo_case(seed, fx);
+        let what = format!("{what} (seed {seed})");
+        let e = o
+            .eval
+            .unwrap_or_else(|| panic!("{what}: no board; must find {:?}", o.must_find));
+        assert_no_false(&e, &what);
+        assert!(o.missed.is_empty(), "{what}: missed {:?}", o.missed);
+        n += e.found.len();
+        sq += e.rms_px * e.rms_px * e.found.len() as f64;
+        max = max.max(e.max_px);
+        eprintln!(
+            "{what}: {} corners (must find {}), rms {:.4} px, max {:.4} px, under glare {} reported of {}",
+            e.found.len(),
+            o.must_find.len(),
+            e.rms_px,
+            e.max_px,
+            o.reported_under_glare,
+            o.under_glare
+        );
+    }
+    (n, (sq / n.max(1) as f64).sqrt(), max)
+}
+
+/// A glare blob whose core clips to white: every corner with no clipping within a square of
+/// it is found, none is more than 0.3 px off, and those under the core are dropped (a corner
+/// reported under the glare is held to the same 0.3 px).
+#[test]
+fn glare_keeps_the_visible_corners_and_drops_the_washed_out_ones() {
+    let glare = PhotoEffects {
+        glare: true,
+        ..CLEAN
+    };
+    let (n, rms, max) = photo_summary(700..706, glare, "glare");
+    assert!(max <= 0.3, "largest corner error {max:.3} px");
+    assert!(rms < 0.1, "rms {rms:.3} px");
+    // The glare hides a real share of the board (else the test tests nothing).
+    assert!(n < 6 * 54 * 9 / 10, "{n} corners found");
+}
+
+/// JPEG at quality 75 (8x8 blocking, ringing at the edges): the same boards as clean renders
+/// are found whole, no false corner, and the RMS error within 1.5x the clean one.
+#[test]
+fn jpeg_artefacts_keep_corners_within_one_and_a_half_clean_errors() {
+    let (n_clean, rms_clean, _) = photo_summary(700..704, CLEAN, "clean");
+    let jpeg = PhotoEffects {
+        jpeg_quality: Some(75),
+        ..CLEAN
+    };
+    let (n, rms, max) = photo_summary(700..704, jpeg, "jpeg 75");
+    assert_eq!(n, n_clean);
+    assert!(
+        rms <= 1.5 * rms_clean,
+        "rms {rms:.4} px, clean {rms_clean:.4} px"
+    );
+    assert!(max < 0.3, "max {max:.3} px");
+}
+
+/// Two hands holding the board by its edges (the thumb sometimes over an outer corner's
+/// squares), then everything at once: glare, hands and JPEG 75.
+#[test]
+fn hands_and_all_photo_effects_give_no_mislocated_corner() {
+    let hands = PhotoEffects { hands: 2, ..CLEAN };
+    let (n, _, max) = photo_summary(706..709, hands, "hands");
+    assert!(max < 0.3, "max {max:.3} px");
+    assert!(n < 3 * 54, "the hands hide no corner: {n}");
+    let all = PhotoEffects {
+        glare: true,
+        jpeg_quality: Some(75),
+        hands: 2,
+    };
+    let (_, rms, max) = photo_summary(706..709, all, "all");
+    assert!(max <= 0.3, "max {max:.3} px");
+    assert!(rms < 0.1, "rms {rms:.3} px");
 }

@@ -792,7 +792,13 @@ fn photo_effects(
             px(edge.x + 0.018 * along.x, edge.y + 0.018 * along.y),
             px(edge.x + reach_m * inward.x, edge.y + reach_m * inward.y),
         ) {
-            hands.push(Hand::gripping(rng, e, i - e, (f - e).norm(), (r - e).norm()));
+            hands.push(Hand::gripping(
+                rng,
+                e,
+                i - e,
+                (f - e).norm(),
+                (r - e).norm(),
+            ));
         }
     }
     apply_rgb(

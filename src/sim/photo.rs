@@ -104,7 +104,10 @@ impl Hand {
         let palm_axis = (-inward * tilt.cos() + along * tilt.sin()).normalize();
         let palm_from = edge_point + palm_axis * (0.3 * finger_px);
         let palm_to = edge_point + palm_axis * (4.8 * finger_px);
-        parts.push((quad_along(palm_from, palm_to, 4.0 * finger_px), shade(rng, 0.8)));
+        parts.push((
+            quad_along(palm_from, palm_to, 4.0 * finger_px),
+            shade(rng, 0.8),
+        ));
         // Fingertips curled round the edge: short stubs over the edge, up to a third of a
         // finger onto the margin.
         for k in 0..4 {
@@ -163,9 +166,9 @@ impl Hand {
 
     /// Whether the hand covers any part of pixel (u, v) or lies within `margin_px` of it.
     pub fn near(&self, p: &Vector2<f64>, margin_px: f64) -> bool {
-        self.parts
-            .iter()
-            .any(|(q, _)| inside(q, p) || (0..4).any(|k| seg_dist(p, &q[k], &q[(k + 1) % 4]) <= margin_px))
+        self.parts.iter().any(|(q, _)| {
+            inside(q, p) || (0..4).any(|k| seg_dist(p, &q[k], &q[(k + 1) % 4]) <= margin_px)
+        })
     }
 }
 
