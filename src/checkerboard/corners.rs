@@ -35,7 +35,9 @@ const RING16_COS: [f32; 16] = [
     0.923_879_5,
 ];
 
-pub(crate) fn chess_response(img: &Plane, radii: &[f64]) -> Plane {
+/// With `ramp`, a linear brightness ramp across each ring is taken out of the
+/// opposite-sample differences (see below).
+pub(crate) fn chess_response(img: &Plane, radii: &[f64], ramp: bool) -> Plane {
     let mut out = Plane::new(img.w, img.h);
     out.data.iter_mut().for_each(|v| *v = f32::MIN);
     let w = img.w as isize;
@@ -69,7 +71,7 @@ pub(crate) fn chess_response(img: &Plane, radii: &[f64]) -> Plane {
                 // the opposite-sample differences, the ramp no longer cancels the response of
                 // a corner on it. Edges still score below zero (their sum term is ~0).
                 let (mut a1, mut b1) = (0.0, 0.0);
-                for k in 0..16 {
+                for k in (0..16).filter(|_| ramp) {
                     a1 += s[k] * RING16_COS[k];
                     b1 += s[k] * RING16_COS[(k + 12) % 16];
                 }
@@ -225,6 +227,9 @@ pub(crate) struct XTestLimits {
     pub max_bend_rad: f64,
     /// Smallest angle between the two edge lines (rad).
     pub min_edge_angle_rad: f64,
+    /// Whether a ring that fails is tried again without its first harmonic (a brightness
+    /// ramp across it); the glare pass of [`crate::checkerboard::detect_checkerboard`].
+    pub ramp: bool,
 }
 
 const RING_SAMPLES: usize = 48;
@@ -268,6 +273,9 @@ fn ring_analysis(img: &Plane, c: Vector2<f64>, r: f64, limits: &XTestLimits) -> 
     let mean = raw.iter().sum::<f64>() / n as f64;
     raw.iter_mut().for_each(|v| *v -= mean);
     ring_sectors(c, r, &raw, limits).or_else(|| {
+        if !limits.ramp {
+            return None;
+        }
         // A corner on a brightness ramp (a glare blob's flank) has the ramp as the ring's
         // first harmonic: its light sectors differ and its crossings shift. An X-junction has
         // no first harmonic of its own, so the ring is tried once more without it.

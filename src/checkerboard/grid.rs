@@ -498,7 +498,15 @@ impl SquareCheck {
 
 /// Samples the centre of every square with at least three known corners and compares its
 /// grey level with the colour the grid's phase predicts.
-pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> Option<SquareCheck> {
+///
+/// With `relative` (the glare pass), each square is judged against its neighbours instead of
+/// the board-wide median (see below).
+pub(crate) fn check_squares(
+    img: &Plane,
+    g: &Grid,
+    points: &[Vector2<f64>],
+    relative: bool,
+) -> Option<SquareCheck> {
     let mut light = Vec::new();
     let mut dark = Vec::new();
     let mut levels: HashMap<(i32, i32), f64> = HashMap::new();
@@ -532,14 +540,20 @@ pub(crate) fn check_squares(img: &Plane, g: &Grid, points: &[Vector2<f64>]) -> O
     let dark_level = median(&mut dark.clone());
     let mid = 0.5 * (light_level + dark_level);
     let contrast = light_level - dark_level;
+    let mut mismatches =
+        light.iter().filter(|&&v| v <= mid).count() + dark.iter().filter(|&&v| v >= mid).count();
     // Each square is judged against its edge neighbours (the other colour) where it has any:
     // a smooth brightness field over the board (the flank of a glare blob, uneven light)
     // then cancels, and the square keeps its own contrast. Squares whose neighbours are
     // about as bright as they are (a glare's saturated core) carry no colour and are left
     // out; at most a third of the squares may be so.
-    let (mut light, mut dark) = (Vec::new(), Vec::new());
-    let (mut mismatches, mut washed) = (0, 0);
-    for (&(i, j), &v) in &levels {
+    let mut washed = 0;
+    if relative {
+        light.clear();
+        dark.clear();
+        mismatches = 0;
+    }
+    for (&(i, j), &v) in levels.iter().filter(|_| relative) {
         let is_light = square_light(g.light_even, i, j);
         let nbs: Vec<f64> = [(1, 0), (-1, 0), (0, 1), (0, -1)]
             .iter()

@@ -165,6 +165,13 @@ pub struct DetectOptions {
     /// most 0.13) clean corners disagree by up to 0.47 px, and 0.2 threw a fifth of them away;
     /// a foreign edge in the window shows in the residual check first.
     pub max_refine_disagreement_px: f64,
+    /// When the board is not found whole, search again in the glare pass and keep its result
+    /// if it has more corners: brightness ramps (a specular highlight's flank) are taken out
+    /// of the corner response, the ring test and the corner model, and squares are judged
+    /// against their neighbours, those washed out to white left out. A second pass rather
+    /// than the default so that every board found whole, and every LiDAR intensity image, is
+    /// detected exactly as without it. Default: camera true, LiDAR false.
+    pub glare_pass: bool,
 }
 
 impl Default for DetectOptions {
@@ -196,6 +203,7 @@ impl DetectOptions {
             model_extent: 0.9,
             max_model_residual: 0.2,
             max_refine_disagreement_px: 0.5,
+            glare_pass: true,
         }
     }
 
@@ -212,6 +220,7 @@ impl DetectOptions {
             refine_window_frac: 0.95,
             refine: RefineMethod::ModelFit,
             max_model_residual: 0.6,
+            glare_pass: false,
             ..Self::camera()
         }
     }
@@ -481,9 +490,20 @@ pub fn detect_checkerboard(
     } else {
         options.downsample.clone()
     };
+    let whole = board.inner_cols * board.inner_rows;
     for &f in &factors {
         let f = f.max(1);
-        match detect_at(&full, f, board, options) {
+        let first = detect_at(&full, f, board, options, false);
+        let found = first.as_ref().map_or(0, |d| d.corners.len());
+        let result = if options.glare_pass && found < whole {
+            match detect_at(&full, f, board, options, true) {
+                Ok(d) if d.corners.len() > found => Ok(d),
+                _ => first,
+            }
+        } else {
+            first
+        };
+        match result {
             Ok(d) => return Ok(d),
             Err(e) => {
                 let rank = |e: &DetectError| match e {
@@ -515,6 +535,7 @@ fn detect_at(
     f: usize,
     board: &BoardSpec,
     o: &DetectOptions,
+    glare: bool,
 ) -> Result<Detection, DetectError> {
     let work = full.downsampled(f);
     if work.w < 16 || work.h < 16 {
@@ -524,13 +545,14 @@ fn detect_at(
         });
     }
     let smooth = work.blurred(o.smooth_sigma_px as f32);
-    let resp = chess_response(&smooth, &o.ring_radii_px);
+    let resp = chess_response(&smooth, &o.ring_radii_px, glare);
     let peaks = local_maxima(&resp, o.response_threshold, 2, o.max_candidates);
     let limits = XTestLimits {
         min_contrast: o.min_contrast,
         min_cnr: o.min_cnr,
         max_bend_rad: 0.45,
         min_edge_angle_rad: 0.35,
+        ramp: glare,
     };
     // X-junction test; peaks that converge onto one corner keep the strongest.
     let mut corners: Vec<XCorner> = Vec::new();
@@ -585,7 +607,7 @@ fn detect_at(
         grown += 1;
         remove_outliers(&mut g.cells, &ctx.points, 0.25);
         let ok = g.cells.len() >= 4
-            && check_squares(&smooth, &g, &ctx.points)
+            && check_squares(&smooth, &g, &ctx.points, glare)
                 .is_some_and(|s| square_check_ok(&s, o.min_contrast));
         if ok {
             for &k in g.cells.values() {
@@ -610,7 +632,7 @@ fn detect_at(
                 }
                 if let Some(mut m) = try_merge(&grids[i], &grids[j], &ctx.points) {
                     remove_outliers(&mut m.cells, &ctx.points, 0.25);
-                    if check_squares(&smooth, &m, &ctx.points)
+                    if check_squares(&smooth, &m, &ctx.points, glare)
                         .is_some_and(|s| square_check_ok(&s, o.min_contrast))
                     {
                         grids[i] = m;
@@ -630,7 +652,7 @@ fn detect_at(
     }
     let mut judged: Vec<Judged> = grids
         .iter()
-        .map(|g| judge(full, &smooth, f, g, &ctx, board, o))
+        .map(|g| judge(full, &smooth, f, g, &ctx, board, o, glare))
         .collect();
     judged.sort_by_key(|j| std::cmp::Reverse((j.detection.is_some(), j.corners)));
     let first = judged.swap_remove(0);
@@ -648,6 +670,7 @@ fn square_check_ok(s: &grid::SquareCheck, min_contrast: f64) -> bool {
 }
 
 /// Refines a grid at full resolution, re-checks it, orients it and sets it against the board.
+#[allow(clippy::too_many_arguments)]
 fn judge(
     full: &Plane,
     smooth: &Plane,
@@ -656,6 +679,7 @@ fn judge(
     ctx: &GrowContext,
     board: &BoardSpec,
     o: &DetectOptions,
+    glare: bool,
 ) -> Judged {
     let fail = |error: DetectError, corners: usize| Judged {
         detection: None,
@@ -688,7 +712,7 @@ fn judge(
             // residual and pulls the two estimates apart (clean corners: residual ~0.03 of the
             // half-contrast, estimates within 0.08 px; corners next to an occluder: >= 0.28).
             //
-            // The check's model has a brightness ramp: on the flank of a glare blob the squares
+            // In the glare pass the check's model has a brightness ramp: on the flank of a glare blob the squares
             // ride on a steep slope, which is no foreign edge. Gradient orthogonality reads the
             // ramp's gradients as edge evidence and shifts the corner, so where the ramp is
             // strong (over a square it changes by more than 10% of the half-contrast) the
@@ -696,7 +720,7 @@ fn judge(
             // glare's core fit no ramp and are dropped by the residual.
             RefineMethod::GradientOrthogonality => refine_corner(full, start, u, v, &rp, &reach)
                 .and_then(|c| {
-                    let m = fit_corner_model(full, c, u, v, &reach.capped(0.6), 1.0, true)?;
+                    let m = fit_corner_model(full, c, u, v, &reach.capped(0.6), 1.0, glare)?;
                     (m.rel_residual <= o.max_model_residual
                         && (m.pos - c).norm() <= o.max_refine_disagreement_px)
                         .then_some(if m.rel_ramp > 0.1 { m.pos } else { c })
@@ -726,8 +750,8 @@ fn judge(
         cells,
         light_even: g.light_even,
     };
-    let Some(sq) =
-        check_squares(smooth, &g2, &ctx.points).filter(|s| square_check_ok(s, o.min_contrast))
+    let Some(sq) = check_squares(smooth, &g2, &ctx.points, glare)
+        .filter(|s| square_check_ok(s, o.min_contrast))
     else {
         return fail(
             DetectError::NoBoard {

@@ -303,8 +303,9 @@ mod tests {
 
     #[test]
     fn jpeg_round_trip_keeps_the_picture_and_adds_artefacts() {
+        // Squares of 5 px, off the 8x8 block grid (aligned flat blocks would code exactly).
         let img = GrayImage::from_fn(64, 48, |u, v| {
-            image::Luma([if (u / 8 + v / 8) % 2 == 0 { 30 } else { 220 }])
+            image::Luma([if (u / 5 + v / 5) % 2 == 0 { 30 } else { 220 }])
         });
         let back = jpeg_round_trip_gray(&img, 75).unwrap();
         assert_eq!(back.dimensions(), img.dimensions());
