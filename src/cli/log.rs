@@ -25,6 +25,14 @@ pub enum LogCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Rewrites a damaged log (MCAP, ROS 1 bag, rosbag2) whole as a clean MCAP at OUT, keeping
+    /// every intact message, and says what was dropped. Refuses an OUT that is the input.
+    Repair {
+        log: PathBuf,
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Every ray of every scan on a topic as CSV, for quick inspection.
     ExportScans {
         log: PathBuf,
@@ -157,6 +165,7 @@ pub fn run(cmd: LogCommand) -> Result<()> {
                     "end": secs(end),
                     "messages": messages,
                     "damage": damage,
+                    "messages_lost": damage.iter().filter_map(|d| d.messages_lost).sum::<u64>(),
                     "skipped_bytes": reader.skipped_bytes(),
                 }))?;
             } else {
@@ -173,8 +182,59 @@ pub fn run(cmd: LogCommand) -> Result<()> {
                 }
                 for d in &damage {
                     println!(
-                        "  damage at byte {}: {} ({} bytes skipped)",
-                        d.offset, d.message, d.skipped_bytes
+                        "  damage at byte {}: {} ({}; {} bytes skipped{})",
+                        d.offset,
+                        d.message,
+                        d.kind,
+                        d.skipped_bytes,
+                        d.messages_lost
+                            .map(|n| format!(", {n} messages lost"))
+                            .unwrap_or_default()
+                    );
+                }
+            }
+        }
+        LogCommand::Repair { log, out, json } => {
+            let report = lidarcam::log::repair::repair(&log, &out)?;
+            if json {
+                print_json(&serde_json::to_value(&report)?)?;
+            } else {
+                println!(
+                    "wrote {} messages from {} ({}) to {}",
+                    report.messages,
+                    log.display(),
+                    report.format,
+                    out.display()
+                );
+                for t in &report.topics {
+                    println!("  {:<32} {:<32} {}", t.name, t.type_name, t.count);
+                }
+                for d in &report.damage {
+                    println!(
+                        "  dropped at byte {}: {} ({}; {} bytes, {} messages)",
+                        d.offset,
+                        d.message,
+                        d.kind,
+                        d.bytes,
+                        d.messages_lost
+                            .map(|n| n.to_string())
+                            .unwrap_or_else(|| "unknown".into())
+                    );
+                }
+                if report.damage.is_empty() {
+                    println!("  no damage found");
+                } else {
+                    println!(
+                        "  {} messages known lost{}",
+                        report.messages_lost,
+                        if report.damage_unknown_loss > 0 {
+                            format!(
+                                ", and {} damaged places whose loss is unknown",
+                                report.damage_unknown_loss
+                            )
+                        } else {
+                            String::new()
+                        }
                     );
                 }
             }

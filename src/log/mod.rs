@@ -14,3 +14,4 @@ pub mod reader;
 
 pub use reader::LogReader;
 pub mod record;
+pub mod repair;

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use crate::lidar2d::LaserScan;
 use crate::log::convert::msg_to_scan;
 use crate::log::mcap_log::{Damage, LogError, LogMessage, McapReader};
-use crate::log::msgs::{LaserScanMsg, MsgError, RosMessage};
+use crate::log::msgs::{LaserScanMsg, MsgError, RosMessage, check_message};
 use crate::log::rosbag1::{self, BagError, BagReader};
 use crate::log::rosbag2::{self, Db3Reader, Rosbag2Reader};
 
@@ -120,10 +120,26 @@ impl LogReader {
             LogReader::Bag { reader, damage, .. } => loop {
                 match reader.next()? {
                     Ok(m) => {
-                        let (type_name, _) = reader
+                        let type_name = reader
                             .connection(m.conn)
-                            .map(|c| (ros2_type_name(&c.msg_type), ()))
+                            .map(|c| ros2_type_name(&c.msg_type))
                             .unwrap_or_default();
+                        // A bag has no checksums: a message that does not parse as its type is
+                        // damaged, and dropped rather than handed out.
+                        if let Some(Err(e)) = check_message(&type_name, "ros1", &m.data) {
+                            damage.push(Damage {
+                                messages_lost: Some(1),
+                                ..Damage::note(
+                                    0,
+                                    "undecodable_message",
+                                    format!(
+                                        "message on {} at {} ns does not parse as {type_name}: {e}",
+                                        m.topic, m.time_ns
+                                    ),
+                                )
+                            });
+                            continue;
+                        }
                         return Some(LogMessage {
                             topic: m.topic,
                             type_name,
@@ -132,11 +148,30 @@ impl LogReader {
                             data: m.data,
                         });
                     }
-                    Err(e) => damage.push(Damage {
-                        offset: bag_offset(&e),
-                        message: e.to_string(),
-                        skipped_bytes: 0,
-                    }),
+                    Err(e) => {
+                        let offset = bag_offset(&e);
+                        let (kind, lost) = match &e {
+                            BagError::Decompress { .. } | BagError::UnknownCompression { .. } => {
+                                // The index says what the chunk held, when the bag has one.
+                                let lost = reader
+                                    .chunk_infos()
+                                    .iter()
+                                    .find(|c| c.chunk_pos == offset)
+                                    .map(|c| c.message_counts.iter().map(|x| u64::from(x.1)).sum());
+                                ("chunk_unreadable", lost)
+                            }
+                            BagError::Truncated { .. } | BagError::IndexMissing { .. } => {
+                                ("truncated", None)
+                            }
+                            BagError::UnknownConnection { .. } => ("unknown_channel", Some(1)),
+                            BagError::InCompressedChunk { .. } => ("chunk_records", None),
+                            _ => ("record", None),
+                        };
+                        damage.push(Damage {
+                            messages_lost: lost,
+                            ..Damage::note(offset, kind, e.to_string())
+                        });
+                    }
                 }
             },
         }

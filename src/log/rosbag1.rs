@@ -890,9 +890,11 @@ impl<R: Read + Seek> BagReader<R> {
         Ok(())
     }
 
-    /// Decompresses a bz2 or lz4 chunk. Whatever decompresses is read, so a chunk cut short
-    /// by the end of the file, or damaged part-way, still gives the records before the damage;
-    /// the damage is reported after them.
+    /// Decompresses a bz2 or lz4 chunk. A chunk cut short by the end of the file gives the
+    /// records that decompressed (bz2 blocks and lz4 frames decode whole blocks, so those bytes
+    /// are as written), then the cut is reported. A chunk that fails verification (bz2's block
+    /// CRC, lz4's frame checksums, the size its header declares) is reported and none of it is
+    /// used: a decoder may hand out wrong bytes before it notices the damage.
     fn open_compressed_chunk(
         &mut self,
         head: &RecordHead,
@@ -911,12 +913,15 @@ impl<R: Read + Seek> BagReader<R> {
                 need: u64::from(head.data_len),
                 left: available,
             })
-        } else {
-            failure.map(|detail| BagError::Decompress {
+        } else if let Some(detail) = failure {
+            self.skipped += take;
+            return Err(BagError::Decompress {
                 offset: head.pos,
-                compression: compression.clone(),
-                detail,
-            })
+                compression,
+                detail: format!("{detail}; none of its messages used"),
+            });
+        } else {
+            None
         };
         if data.is_empty() {
             self.skipped += take;
@@ -2038,9 +2043,13 @@ mod tests {
                 ("none", records.len(), records.clone()),
             ]);
             let (msgs, errs, _) = read_all(&bytes).unwrap();
-            // Every message of the intact chunk, and some or none of the damaged one.
-            assert!(msgs.len() >= 40 && msgs.len() < 80, "{}", msgs.len());
-            assert_eq!(msgs[msgs.len() - 40].time_ns, T0);
+            // Every message of the intact chunk and none of the damaged one: a decoder can
+            // hand out wrong bytes before its checksum fails.
+            assert_eq!(msgs.len(), 40, "{compression}");
+            assert_eq!(msgs[0].time_ns, T0);
+            for (i, m) in msgs.iter().enumerate() {
+                assert_eq!(m.decode::<LaserScanMsg>().unwrap(), scan(i as u64));
+            }
             assert_eq!(errs.len(), 1, "{compression}: {errs:?}");
             let text = errs[0].to_string();
             assert!(
@@ -2082,7 +2091,8 @@ mod tests {
         let records = chunk_records(3);
         let (bytes, at) = bag_of_chunks(&[("bz2", records.len() + 10, compress("bz2", &records))]);
         let (msgs, errs, _) = read_all(&bytes).unwrap();
-        assert_eq!(msgs.len(), 3);
+        // The declared size is a check like a checksum: the chunk failed, none of it is used.
+        assert_eq!(msgs.len(), 0);
         let text = errs[0].to_string();
         assert!(
             text.contains(&format!("byte {}", at[0]))

@@ -44,11 +44,7 @@ fn bag_error(path: &Path, message: impl Into<String>) -> LogError {
 }
 
 fn note(message: String) -> Damage {
-    Damage {
-        offset: 0,
-        message,
-        skipped_bytes: 0,
-    }
+    Damage::note(0, "note", message)
 }
 
 /// A file name for messages: the last component of `path`.
