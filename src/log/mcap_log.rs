@@ -988,10 +988,10 @@ impl<R: Read + Seek> McapReader<R> {
     }
 
     /// After damage at `from - 1`: the next offset where a record to resume at starts, scanning
-    /// forward (never past the next chunk the summary's index knows), and whether every byte
-    /// passed over was zero. Linear: each byte is looked at once, and verifying candidates is
+    /// forward (never past the next chunk the summary's index knows), and how many of the bytes
+    /// passed over were zero. Linear: each byte is looked at once, and verifying candidates is
     /// bounded by the resync budget.
-    fn resync(&mut self, from: u64) -> (Option<u64>, bool) {
+    fn resync(&mut self, from: u64) -> (Option<u64>, u64) {
         const CANDIDATES: [u8; 4] = [op::CHUNK, op::SCHEMA, op::CHANNEL, op::MESSAGE];
         let known_next = self
             .indexed_chunks
@@ -999,12 +999,12 @@ impl<R: Read + Seek> McapReader<R> {
             .map(|c| c.start)
             .find(|&s| s >= from && s < self.len);
         let until = known_next.unwrap_or(self.len);
-        let mut all_zero = true;
+        let mut zeros = 0u64;
         let mut window_start = from;
         let mut window = vec![0u8; 1 << 16];
         while window_start + 9 <= until {
             let Some(n) = self.read_window(window_start, &mut window) else {
-                return (None, false);
+                return (None, zeros);
             };
             if n < 9 {
                 break;
@@ -1012,9 +1012,7 @@ impl<R: Read + Seek> McapReader<R> {
             let starts = ((n - 8) as u64).min(until - window_start) as usize;
             for i in 0..starts {
                 let opcode = window[i];
-                if opcode != 0 {
-                    all_zero = false;
-                }
+                zeros += u64::from(opcode == 0);
                 if !CANDIDATES.contains(&opcode) {
                     continue;
                 }
@@ -1022,26 +1020,22 @@ impl<R: Read + Seek> McapReader<R> {
                     u64::from_le_bytes(window[i + 1..i + 9].try_into().expect("8 bytes"));
                 let at = window_start + i as u64;
                 if self.candidate(at, opcode, body_len) {
-                    return (Some(at), all_zero);
+                    return (Some(at), zeros);
                 }
             }
             window_start += starts as u64;
         }
-        if let Some(next) = known_next {
-            return (Some(next), all_zero && self.zeros_between(window_start, next));
-        }
-        if window_start < self.len {
-            all_zero &= self.zeros_between(window_start, self.len);
-        }
-        (None, all_zero)
+        let end = known_next.unwrap_or(self.len);
+        zeros += self.zeros_between(window_start, end);
+        (known_next, zeros)
     }
 
-    /// Whether the few bytes in `[from, to)` (under a window) are all zero.
-    fn zeros_between(&mut self, from: u64, to: u64) -> bool {
+    /// How many of the few bytes in `[from, to)` (under a window) are zero.
+    fn zeros_between(&mut self, from: u64, to: u64) -> u64 {
         let mut buf = vec![0u8; (to.saturating_sub(from)).min(1 << 16) as usize];
         match self.read_window(from, &mut buf) {
-            Some(n) => buf[..n].iter().all(|&b| b == 0),
-            None => false,
+            Some(n) => buf[..n].iter().filter(|&&b| b == 0).count() as u64,
+            None => 0,
         }
     }
 
@@ -1081,17 +1075,22 @@ impl<R: Read + Seek> McapReader<R> {
                     self.pos = next;
                     return;
                 }
-                let (resume, all_zero) = self.resync(at + 1);
+                let (resume, zeros) = self.resync(at + 1);
                 let end = resume.unwrap_or(self.len);
-                let kind = if all_zero && end - at >= 9 {
-                    "zero_filled"
+                // Mostly zeros: what a power cut (or a zeroed block) leaves, whatever the first
+                // bad record said.
+                let (kind, message) = if zeros >= 9 && zeros * 10 >= (end - at) * 9 {
+                    (
+                        "zero_filled",
+                        format!(
+                            "{}; {zeros} of the {} bytes passed over are zeros (as a power cut \
+                             or a zeroed block leaves)",
+                            bad.message,
+                            end - at
+                        ),
+                    )
                 } else {
-                    bad.kind
-                };
-                let message = if kind == "zero_filled" {
-                    format!("{} zero bytes (as a power cut leaves)", end - at)
-                } else {
-                    bad.message
+                    (bad.kind, bad.message)
                 };
                 let mut d = Damage::new(at, kind, message, end - at);
                 d.messages_lost = self.indexed_messages_in(at, end);
