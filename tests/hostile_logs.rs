@@ -45,7 +45,12 @@ fn read_all(path: &Path) -> (Vec<Msg>, LogReader) {
 /// Writes `bytes` as `name`, runs `log info --json` and `log repair --json` on it, and checks
 /// that the reader, the repaired file (read with the `mcap` crate) and the reports all hold
 /// exactly `expected`. Returns the `log info` JSON.
-fn check_recovery(name: &str, bytes: &[u8], expected: &[Msg], lost: Option<u64>) -> serde_json::Value {
+fn check_recovery(
+    name: &str,
+    bytes: &[u8],
+    expected: &[Msg],
+    lost: Option<u64>,
+) -> serde_json::Value {
     let dir = tempdir("hostile-recovery");
     let path = dir.join(format!("{name}.mcap"));
     std::fs::write(&path, bytes).unwrap();
@@ -61,12 +66,22 @@ fn check_recovery(name: &str, bytes: &[u8], expected: &[Msg], lost: Option<u64>)
     assert!(ok, "{name}: {err}");
     let info: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(info["messages"], expected.len() as u64, "{name}");
-    assert!(!info["damage"].as_array().unwrap().is_empty(), "{name}: {info}");
+    assert!(
+        !info["damage"].as_array().unwrap().is_empty(),
+        "{name}: {info}"
+    );
     if let Some(lost) = lost {
         assert_eq!(info["messages_lost"], lost, "{name}: {info}");
     }
     for d in info["damage"].as_array().unwrap() {
-        for field in ["offset", "bytes", "kind", "message", "skipped_bytes", "messages_lost"] {
+        for field in [
+            "offset",
+            "bytes",
+            "kind",
+            "message",
+            "skipped_bytes",
+            "messages_lost",
+        ] {
             assert!(d.get(field).is_some(), "{name}: {d} lacks {field}");
         }
     }
@@ -84,7 +99,11 @@ fn check_recovery(name: &str, bytes: &[u8], expected: &[Msg], lost: Option<u64>)
     assert_eq!(report["damage"], info["damage"], "{name}");
     let clean = std::fs::read(&repaired).unwrap();
     let back = damage::mcap_messages(&clean);
-    assert_eq!(damage::multiset(&back), damage::multiset(expected), "{name}: repaired");
+    assert_eq!(
+        damage::multiset(&back),
+        damage::multiset(expected),
+        "{name}: repaired"
+    );
     // The repaired log is clean: our reader finds no damage in it.
     let (_, r) = read_all(&repaired);
     assert!(r.damage().is_empty(), "{name}: {:?}", r.damage());
@@ -98,7 +117,10 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
     let chunks = damage::chunks(bytes);
     assert!(chunks.len() >= 5, "{} chunks", chunks.len());
     let all = damage::mcap_messages(bytes);
-    assert_eq!(all.len(), chunks.iter().map(|c| c.messages.len()).sum::<usize>());
+    assert_eq!(
+        all.len(),
+        chunks.iter().map(|c| c.messages.len()).sum::<usize>()
+    );
     let count = |i: usize| chunks[i].messages.len() as u64;
 
     // One flipped bit in the first chunk (which holds the first schemas and channels): only
@@ -137,7 +159,11 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
     let last = info["damage"].as_array().unwrap().last().unwrap().clone();
     assert_eq!(last["kind"], "zero_filled", "{info}");
     assert_eq!(last["offset"], c3.start as u64, "{info}");
-    assert_eq!(last["bytes"], (cut + zeros - c3.start) as u64, "the real count: {info}");
+    assert_eq!(
+        last["bytes"],
+        (cut + zeros - c3.start) as u64,
+        "the real count: {info}"
+    );
 
     // Cut short inside chunk 3.
     check_recovery(
@@ -165,7 +191,11 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
     let intact = damage::intact(&chunks, |i| i == 0 || i >= 3);
     let in_intact = damage::multiset(&intact);
     for m in &got {
-        assert!(in_intact.contains_key(m), "a message not in an intact chunk: {}", m.0);
+        assert!(
+            in_intact.contains_key(m),
+            "a message not in an intact chunk: {}",
+            m.0
+        );
     }
     let unknown: u64 = r
         .damage()
@@ -173,8 +203,16 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
         .filter(|d| d.kind == "unknown_channel")
         .map(|d| d.messages_lost.unwrap())
         .sum();
-    assert_eq!(got.len() as u64 + unknown, intact.len() as u64, "{:?}", r.damage());
-    assert!(got.len() as u64 > unknown, "most channels are found in later chunks");
+    assert_eq!(
+        got.len() as u64 + unknown,
+        intact.len() as u64,
+        "{:?}",
+        r.damage()
+    );
+    assert!(
+        got.len() as u64 > unknown,
+        "most channels are found in later chunks"
+    );
 }
 
 #[test]
@@ -206,7 +244,12 @@ fn resync_is_linear_on_a_crafted_log() {
             "{name}: {} bytes read verifying candidates",
             r.resync_work()
         );
-        assert_eq!(r.skipped_bytes(), bytes.len() as u64 - 8, "{name}: {:?}", r.damage());
+        assert_eq!(
+            r.skipped_bytes(),
+            bytes.len() as u64 - 8,
+            "{name}: {:?}",
+            r.damage()
+        );
     }
 }
 
@@ -227,7 +270,10 @@ fn a_long_zero_tail_is_skipped_fast_and_counted() {
     let last = r.damage().last().unwrap().clone();
     assert_eq!(last.kind, "zero_filled", "{last:?}");
     // The message indexes after chunk 2 are read as records; the zeros start after them.
-    assert!(last.bytes >= zeros as u64 && last.bytes < zeros as u64 + 4096, "{last:?}");
+    assert!(
+        last.bytes >= zeros as u64 && last.bytes < zeros as u64 + 4096,
+        "{last:?}"
+    );
 }
 
 #[test]
@@ -246,7 +292,12 @@ fn repair_refuses_its_input_under_any_name_and_leaves_no_temp_file() {
     std::fs::create_dir_all(dir.join("sub")).unwrap();
     let dotted = dir.join("sub/../in.mcap");
     for out in [&log, &link, &hard, &dotted] {
-        let (ok, _, err) = lidarcam(&["log", "repair", log.to_str().unwrap(), out.to_str().unwrap()]);
+        let (ok, _, err) = lidarcam(&[
+            "log",
+            "repair",
+            log.to_str().unwrap(),
+            out.to_str().unwrap(),
+        ]);
         assert!(!ok, "{}", out.display());
         assert!(err.contains("is the input"), "{err}");
     }
@@ -254,7 +305,8 @@ fn repair_refuses_its_input_under_any_name_and_leaves_no_temp_file() {
     let bag = dir.join("bag");
     std::fs::create_dir_all(&bag).unwrap();
     std::fs::copy(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags/mcap-zstd-message/metadata.yaml"),
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/bags/mcap-zstd-message/metadata.yaml"),
         bag.join("metadata.yaml"),
     )
     .unwrap();
@@ -265,7 +317,11 @@ fn repair_refuses_its_input_under_any_name_and_leaves_no_temp_file() {
         bag.join("clean.mcap").to_str().unwrap(),
     ]);
     assert!(!ok && err.contains("inside the input"), "{err}");
-    assert_eq!(std::fs::read(&log).unwrap(), before, "the input is untouched");
+    assert_eq!(
+        std::fs::read(&log).unwrap(),
+        before,
+        "the input is untouched"
+    );
     let leftovers: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok())
@@ -301,14 +357,29 @@ fn damaged_lz4_chunks_of_a_ros1_bag_hand_out_nothing_damaged() {
     let (got, r) = read_all(&path);
     let known = damage::multiset(&original);
     for m in &got {
-        assert!(known.contains_key(m), "a damaged message handed out on {}", m.0);
+        assert!(
+            known.contains_key(m),
+            "a damaged message handed out on {}",
+            m.0
+        );
     }
     let lost: u64 = r.damage().iter().filter_map(|d| d.messages_lost).sum();
     assert!(!got.is_empty() && got.len() < original.len());
-    assert_eq!(got.len() as u64 + lost, original.len() as u64, "{:?}", r.damage());
+    assert_eq!(
+        got.len() as u64 + lost,
+        original.len() as u64,
+        "{:?}",
+        r.damage()
+    );
     // Repair writes those messages to a clean MCAP.
     let out = dir.join("repaired.mcap");
-    let (ok, json, err) = lidarcam(&["log", "repair", path.to_str().unwrap(), out.to_str().unwrap(), "--json"]);
+    let (ok, json, err) = lidarcam(&[
+        "log",
+        "repair",
+        path.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(ok, "{err}");
     let report: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(report["messages"], got.len() as u64);

@@ -16,7 +16,9 @@ fn check<M: RosMessage>(data: &[u8]) {
     }
     if let Ok(m) = M::from_ros1(data) {
         let once = m.to_ros1(0);
-        let again = M::from_ros1(&once).expect("our own ROS 1 bytes decode").to_ros1(0);
+        let again = M::from_ros1(&once)
+            .expect("our own ROS 1 bytes decode")
+            .to_ros1(0);
         assert_eq!(once, again);
     }
 }

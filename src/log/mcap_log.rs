@@ -1069,7 +1069,11 @@ impl<R: Read + Seek> McapReader<R> {
                     let mut d = Damage::new(at, bad.kind, bad.message, next - at);
                     d.messages_lost = self.indexed_messages_in(at, next);
                     self.damage.push(d);
-                    if self.damage.last().is_some_and(|d| d.messages_lost.is_none()) {
+                    if self
+                        .damage
+                        .last()
+                        .is_some_and(|d| d.messages_lost.is_none())
+                    {
                         self.counting_lost = Some(self.damage.len() - 1);
                     }
                     self.pos = next;

@@ -72,7 +72,10 @@ pub fn check_output_path(input: &Path, out: &Path) -> Result<(), LogError> {
         None
     };
     if out.is_dir() {
-        return Err(refuse(out, "is a folder; give the repaired log's file name"));
+        return Err(refuse(
+            out,
+            "is a folder; give the repaired log's file name",
+        ));
     }
     let name = out
         .file_name()
@@ -97,7 +100,10 @@ pub fn check_output_path(input: &Path, out: &Path) -> Result<(), LogError> {
     if out_real == input_real || same_file() {
         return Err(refuse(
             out,
-            format!("is the input {} itself: repair writes a new file", input.display()),
+            format!(
+                "is the input {} itself: repair writes a new file",
+                input.display()
+            ),
         ));
     }
     if let Some(dir) = input_dir
@@ -105,7 +111,10 @@ pub fn check_output_path(input: &Path, out: &Path) -> Result<(), LogError> {
     {
         return Err(refuse(
             out,
-            format!("lies inside the input bag {}: write it elsewhere", dir.display()),
+            format!(
+                "lies inside the input bag {}: write it elsewhere",
+                dir.display()
+            ),
         ));
     }
     Ok(())
@@ -162,7 +171,11 @@ fn write_repaired(
     };
     let mut w = mcap::WriteOptions::new()
         .profile(profile)
-        .library(concat!("lidarcam ", env!("CARGO_PKG_VERSION"), " log repair"))
+        .library(concat!(
+            "lidarcam ",
+            env!("CARGO_PKG_VERSION"),
+            " log repair"
+        ))
         .chunk_size(Some(1 << 20))
         .create(BufWriter::with_capacity(1 << 16, file))
         .map_err(mcap_err)?;
