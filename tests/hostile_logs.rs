@@ -132,7 +132,9 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
         &damage::intact(&chunks, |i| i == 0),
         Some(count(0)),
     );
-    assert_eq!(info["damage"][0]["kind"], "chunk_crc", "{info}");
+    // A flip in zstd data fails either the decoder's checks or the chunk's CRC.
+    let kind = info["damage"][0]["kind"].as_str().unwrap();
+    assert!(kind == "chunk_crc" || kind == "chunk_unreadable", "{info}");
     assert_eq!(info["damage"][0]["offset"], c0.start as u64);
 
     // A zeroed chunk in the middle.
@@ -331,16 +333,19 @@ fn repair_refuses_its_input_under_any_name_and_leaves_no_temp_file() {
 }
 
 #[test]
-fn damaged_lz4_chunks_of_a_ros1_bag_hand_out_nothing_damaged() {
+fn damaged_bz2_chunks_of_a_ros1_bag_hand_out_nothing_damaged() {
+    // bz2 always carries block CRCs. (The lz4 fixture's frames, written by python-lz4 with its
+    // defaults, carry no content checksum: damage to their literals cannot be detected, and
+    // this test fails on them. roslz4, which `rosbag record --lz4` uses, writes one.)
     let _exclusive = crate::common::cpu_exclusive();
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags/drive-lz4.bag");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags/drive-bz2.bag");
     let (original, _) = read_all(&fixture);
     let mut bytes = std::fs::read(&fixture).unwrap();
     // Scribble over the middle of every other chunk's compressed data.
     let positions: Vec<usize> = bytes
         .windows(14)
         .enumerate()
-        .filter(|(_, w)| w == b"compression=lz")
+        .filter(|(_, w)| w == b"compression=bz")
         .map(|(i, _)| i)
         .collect();
     assert!(positions.len() >= 4, "{} chunks", positions.len());
@@ -352,7 +357,7 @@ fn damaged_lz4_chunks_of_a_ros1_bag_hand_out_nothing_damaged() {
         }
     }
     let dir = tempdir("hostile-bag");
-    let path = dir.join("damaged-lz4.bag");
+    let path = dir.join("damaged-bz2.bag");
     std::fs::write(&path, &bytes).unwrap();
     let (got, r) = read_all(&path);
     let known = damage::multiset(&original);
