@@ -356,6 +356,8 @@ pub struct McapMessage {
 #[derive(Debug, Clone)]
 struct IndexedChunk {
     start: u64,
+    /// The chunk record's length, opcode and length field included.
+    length: u64,
     message_index_offsets: Vec<u64>,
 }
 
@@ -674,6 +676,23 @@ impl<R: Read + Seek> McapReader<R> {
             }
             at += 9 + len as usize;
         }
+        // An index entry is used only where the file holds that chunk (a spliced or rewritten
+        // file can carry a stale summary whose CRC still holds).
+        let mut verified = Vec::with_capacity(self.indexed_chunks.len());
+        for c in std::mem::take(&mut self.indexed_chunks) {
+            let mut head = [0u8; 9];
+            if c.start
+                .checked_add(c.length)
+                .is_some_and(|end| end <= self.len)
+                && self.read_exact_at(c.start, &mut head).is_ok()
+                && head[0] == op::CHUNK
+                && u64::from_le_bytes(head[1..9].try_into().expect("8 bytes")).checked_add(9)
+                    == Some(c.length)
+            {
+                verified.push(c);
+            }
+        }
+        self.indexed_chunks = verified;
         self.indexed_chunks.sort_by_key(|c| c.start);
         self.chunked |= !self.indexed_chunks.is_empty();
     }
@@ -1147,6 +1166,7 @@ fn parse_chunk_index(body: &[u8]) -> Option<IndexedChunk> {
         Some(u64::from_le_bytes(body.get(i..i + 8)?.try_into().ok()?))
     };
     let start = u64_at(16)?;
+    let length = u64_at(24)?;
     let map_len = u32::from_le_bytes(body.get(32..36)?.try_into().ok()?) as usize;
     let map = body.get(36..36usize.checked_add(map_len)?)?;
     if map_len % 10 != 0 {
@@ -1158,6 +1178,7 @@ fn parse_chunk_index(body: &[u8]) -> Option<IndexedChunk> {
         .collect();
     Some(IndexedChunk {
         start,
+        length,
         message_index_offsets,
     })
 }
