@@ -14,6 +14,7 @@ mod hostile_causes;
 mod hostile_time;
 mod hostile_memory;
 mod hostile_outputs;
+mod hostile_logs;
 mod images;
 mod kobuki;
 mod live;

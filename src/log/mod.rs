@@ -14,6 +14,7 @@ pub mod reader;
 
 pub use reader::LogReader;
 pub mod record;
+pub mod repair;
 
 /// The most one compressed block of a log (an MCAP or ROS 1 chunk, a rosbag2 message) may
 /// decompress to: more is taken for damage or a decompression bomb and refused before it is
