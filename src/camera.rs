@@ -14,13 +14,17 @@ use serde::{Deserialize, Serialize};
 #[serde(deny_unknown_fields)]
 pub struct Intrinsics {
     /// Focal lengths in pixels.
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub fx: f64,
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub fy: f64,
     /// Principal point in pixels.
+    #[serde(deserialize_with = "crate::checked::finite")]
     pub cx: f64,
+    #[serde(deserialize_with = "crate::checked::finite")]
     pub cy: f64,
     /// `[k1, k2, p1, p2, k3]`, OpenCV order. Default: no distortion.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::checked::finite_array")]
     pub distortion: [f64; 5],
 }
 

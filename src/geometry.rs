@@ -37,7 +37,11 @@ pub enum GeometryError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseRecord {
+    #[serde(deserialize_with = "crate::checked::finite_array")]
     pub translation_m: [f64; 3],
+    /// Need not be exactly unit (files round), but finite: [`PoseRecord::to_pose`] checks the
+    /// norm.
+    #[serde(deserialize_with = "crate::checked::finite_array")]
     pub quaternion_xyzw: [f64; 4],
 }
 

@@ -19,6 +19,7 @@
 
 pub mod calib;
 pub mod camera;
+pub mod checked;
 pub mod checkerboard;
 pub mod compare;
 pub mod contour;

@@ -10,6 +10,18 @@ use clap::{Parser, Subcommand};
 
 mod cli;
 
+use cli::values::{
+    MAX_FPS, MAX_RUN_SECONDS, MAX_SIM_SECONDS, board_size, count_in, number_in, positive_up_to,
+};
+
+/// Most board poses of a simulated or demo session.
+const MAX_POSES: usize = 200;
+/// Most scans per LiDAR per pose.
+const MAX_SCANS: usize = 1000;
+/// Most scans per LiDAR of a whole simulated session (poses x scans): 10000 keeps a session
+/// of two LiDARs well under a gigabyte.
+const MAX_SESSION_SCANS: usize = 10_000;
+
 use lidarcam::demo::{calibrate_and_write, notes, summary_table};
 use lidarcam::lidar2d::LidarModel;
 use lidarcam::rig::{Rig, default_rig};
@@ -36,12 +48,12 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Board poses.
-        #[arg(long, default_value_t = 15)]
+        /// Board poses (1 to 200).
+        #[arg(long, default_value_t = 15, value_parser = count_in(1usize, MAX_POSES))]
         poses: usize,
         /// Then drive the calibrated robot past objects for this long and map the log (0: stop
-        /// after the calibration).
-        #[arg(long, default_value_t = 32.0)]
+        /// after the calibration; at most 3600).
+        #[arg(long, default_value_t = 32.0, value_parser = number_in(0.0, MAX_SIM_SECONDS))]
         drive_seconds: f64,
         /// Print one JSON object instead of the table.
         #[arg(long)]
@@ -78,8 +90,8 @@ enum Command {
         rig: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// Seconds to record (default: until Ctrl-C).
-        #[arg(long)]
+        /// Seconds to record (default: until Ctrl-C; at most 30 days).
+        #[arg(long, value_parser = positive_up_to(MAX_RUN_SECONDS))]
         duration: Option<f64>,
         /// Override a LiDAR's port: NAME=PORT (repeatable).
         #[arg(long, value_parser = cli::log::parse_lidar_port)]
@@ -126,7 +138,8 @@ enum SimCommand {
     /// Views of the default checkerboard for camera intrinsics: DIR/images/NN.png and
     /// DIR/truth.toml.
     Intrinsics {
-        #[arg(long, default_value_t = 10)]
+        /// Views (1 to 200).
+        #[arg(long, default_value_t = 10, value_parser = count_in(1usize, 200))]
         views: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -148,8 +161,8 @@ enum SimCommand {
         /// Slide the board to the edge of the view, about 30% of its corners outside the image.
         #[arg(long)]
         at_border: bool,
-        /// LiDAR integration time (frames merged), seconds.
-        #[arg(long, default_value_t = 1.0)]
+        /// LiDAR integration time (frames merged), seconds (at most 10).
+        #[arg(long, default_value_t = 1.0, value_parser = positive_up_to(10.0))]
         duration: f64,
         /// Shot number: shots of one seed share the rig (the truth extrinsic) with the board
         /// placed anew, for joint calibration from several shots.
@@ -159,7 +172,8 @@ enum SimCommand {
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
     Contours {
-        #[arg(long)]
+        /// Views (1 to 100000).
+        #[arg(long, value_parser = count_in(1usize, 100_000))]
         count: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -171,14 +185,15 @@ enum SimCommand {
     Drive {
         #[arg(long)]
         rig: PathBuf,
-        #[arg(long, default_value_t = 20.0)]
+        /// Seconds to drive (at most 3600).
+        #[arg(long, default_value_t = 20.0, value_parser = positive_up_to(MAX_SIM_SECONDS))]
         seconds: f64,
         #[arg(long)]
         out: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Camera frames per second.
-        #[arg(long, default_value_t = 5.0)]
+        /// Camera frames per second (at most 60).
+        #[arg(long, default_value_t = 5.0, value_parser = positive_up_to(MAX_FPS))]
         fps: f64,
         #[arg(long)]
         json: bool,
@@ -189,7 +204,8 @@ enum SimCommand {
     Vboard {
         #[arg(long)]
         rig: PathBuf,
-        #[arg(long, default_value_t = 15)]
+        /// Board poses (1 to 200).
+        #[arg(long, default_value_t = 15, value_parser = count_in(1usize, MAX_POSES))]
         poses: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -200,11 +216,11 @@ enum SimCommand {
         /// poses, it stands still 2-4 s at each (truth on /sim/truth).
         #[arg(long)]
         log: Option<PathBuf>,
-        /// Camera frames per second of the log.
-        #[arg(long, default_value_t = 5.0, requires = "log")]
+        /// Camera frames per second of the log (at most 60).
+        #[arg(long, default_value_t = 5.0, requires = "log", value_parser = positive_up_to(MAX_FPS))]
         fps: f64,
-        /// Scans per LiDAR per pose.
-        #[arg(long, default_value_t = 30)]
+        /// Scans per LiDAR per pose (1 to 1000; poses x scans at most 10000).
+        #[arg(long, default_value_t = 30, value_parser = count_in(1usize, MAX_SCANS))]
         scans: usize,
         /// Simulate every LiDAR as this model instead of the rig's.
         #[arg(long, value_parser = parse_model)]
@@ -239,8 +255,9 @@ enum CalibrateCommand {
         /// A shot's camera image, in the order of the clouds.
         #[arg(long, num_args = 1.., required = true)]
         image: Vec<PathBuf>,
-        /// Use only the first S seconds of each shot's cloud (per-point time needed).
-        #[arg(long)]
+        /// Use only the first S seconds of each shot's cloud (per-point time needed; at most
+        /// 3600).
+        #[arg(long, value_parser = positive_up_to(MAX_SIM_SECONDS))]
         window: Option<f64>,
         /// Where the LiDAR's 3D corners come from: the pattern fitted to all board points,
         /// or the detected corners lifted one by one (the paper's way).
@@ -258,10 +275,11 @@ enum CalibrateCommand {
         #[arg(long, num_args = 1.., required = true)]
         images: Vec<PathBuf>,
         /// Inner corners, COLSxROWS as OpenCV counts them (a board of 10x7 squares is 9x6).
-        #[arg(long, value_parser = cli::checkerboard::parse_board, default_value = "9x6")]
+        /// Each count from 2 to 64.
+        #[arg(long, value_parser = board_size, default_value = "9x6")]
         board: (usize, usize),
-        /// Square size, metres.
-        #[arg(long, default_value_t = 0.05)]
+        /// Square size, metres (at most 10).
+        #[arg(long, default_value_t = 0.05, value_parser = positive_up_to(10.0))]
         square: f64,
         #[arg(long)]
         json: bool,
@@ -281,8 +299,8 @@ enum CalibrateCommand {
         /// With --log: also write the poses taken, in the session layout.
         #[arg(long, requires = "log")]
         save_session: Option<PathBuf>,
-        /// With --log: scans per LiDAR taken from each still interval (at most).
-        #[arg(long, default_value_t = 30, requires = "log")]
+        /// With --log: scans per LiDAR taken from each still interval (at most; 1 to 1000).
+        #[arg(long, default_value_t = 30, requires = "log", value_parser = count_in(1usize, MAX_SCANS))]
         scans: usize,
         /// The calibrated rig to write; camera_info, static transforms and overlays go beside it.
         /// Default: DATA/calibrated-rig.toml; with --log, SAVE_SESSION/calibrated-rig.toml, else
@@ -509,12 +527,6 @@ fn run() -> Result<()> {
                 },
         } => {
             let rig_file = Rig::load(&rig)?;
-            if !(seconds > 0.0 && seconds <= 3600.0) {
-                bail!("--seconds must be in (0, 3600], got {seconds}");
-            }
-            if !(fps > 0.0 && fps <= 60.0) {
-                bail!("--fps must be in (0, 60], got {fps}");
-            }
             let mut cfg = lidarcam::sim::drive::DriveConfig::new(seconds, seed);
             cfg.camera_fps = fps;
             let start = Instant::now();
@@ -559,6 +571,12 @@ fn run() -> Result<()> {
                     json,
                 },
         } => {
+            if poses * scans > MAX_SESSION_SCANS {
+                bail!(
+                    "--poses {poses} x --scans {scans} is {} scans per LiDAR; at most {MAX_SESSION_SCANS}",
+                    poses * scans
+                );
+            }
             let rig_file = Rig::load(&rig)?;
             let mut cfg = VBoardSessionConfig::new(poses, seed);
             cfg.scans_per_pose = scans;

@@ -56,25 +56,28 @@ pub enum RigError {
     },
 }
 
-fn positive<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    let v = f64::deserialize(d)?;
-    if v.is_finite() && v > 0.0 {
+/// Widest or tallest camera image, pixels: beyond 16K a size is a typo, and every image
+/// buffer is allocated from it.
+pub const MAX_CAMERA_SIDE: u32 = 16384;
+/// Most pixels of a camera image (50 megapixels: an 8K sensor is 33).
+pub const MAX_CAMERA_PIXELS: u64 = 50_000_000;
+/// Longest latency a sensor may declare, seconds: more is not a latency but a wrong unit.
+pub const MAX_LATENCY_S: f64 = 60.0;
+/// Highest camera frame rate a rig may declare.
+pub const MAX_CAMERA_FPS: f64 = 1000.0;
+/// Fastest serial line a rig may declare, baud.
+pub const MAX_BAUD: u32 = 4_000_000;
+/// Most inner corners of a checkerboard along one side.
+pub const MAX_BOARD_CORNERS: usize = 64;
+
+fn camera_side<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    let v = u32::deserialize(d)?;
+    if (1..=MAX_CAMERA_SIDE).contains(&v) {
         Ok(v)
     } else {
         Err(serde::de::Error::custom(format!(
-            "must be a positive number, got {v}"
+            "must be a whole number of pixels from 1 to {MAX_CAMERA_SIDE}, got {v}"
         )))
-    }
-}
-
-fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
-    let v = u32::deserialize(d)?;
-    if v > 0 {
-        Ok(v)
-    } else {
-        Err(serde::de::Error::custom(
-            "must be a positive integer, got 0",
-        ))
     }
 }
 
@@ -83,10 +86,10 @@ fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 #[serde(deny_unknown_fields)]
 pub struct BaseSpec {
     /// Distance between the wheels' contact points, metres.
-    #[serde(deserialize_with = "positive")]
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub wheel_base_m: f64,
     /// Encoder ticks per metre of wheel travel.
-    #[serde(deserialize_with = "positive")]
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub ticks_per_metre: f64,
     /// Serial port of the base, such as `/dev/kobuki` (the udev rule's symlink).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -96,11 +99,30 @@ pub struct BaseSpec {
     pub heading: Option<crate::kobuki::odometry::HeadingSource>,
     /// Seconds from a frame leaving the base to its bytes being readable here, besides the
     /// serial line itself. Default: 0.001 (the FTDI latency timer the Kobuki's udev rule sets).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::non_negative_opt"
+    )]
     pub latency_s: Option<f64>,
     /// Odometry topic (`nav_msgs/Odometry`), as the driver names it. Default: `/odom`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub odom_topic: Option<String>,
+    /// The fastest the base may be driven, m/s: faster commands are clamped to it, with a
+    /// warning. Default: a Kobuki's 0.7.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::positive_opt"
+    )]
+    pub max_linear_m_s: Option<f64>,
+    /// The fastest the base may turn, rad/s. Default: a Kobuki's 180 deg/s (pi).
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::positive_opt"
+    )]
+    pub max_angular_rad_s: Option<f64>,
 }
 
 /// The odometry topic of a rig without a `[base]` or without `odom_topic` (kobuki_node's).
@@ -132,7 +154,7 @@ pub struct Lidar2dSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub serial: Option<String>,
     /// Height of the scan plane above the floor, metres (measured by the user).
-    #[serde(deserialize_with = "positive")]
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub height_m: f64,
     /// Pose of the LiDAR on the base (nominal until calibrated).
     pub base_from_lidar: PoseRecord,
@@ -154,6 +176,7 @@ pub struct LidarCalibration {
     /// Scan plane (x, y, 1) in metres to pixels, row-major, last element 1. When the camera
     /// has intrinsics, it maps to ideal (undistorted) pixels: apply the lens distortion after
     /// it. Without intrinsics it maps to raw pixels.
+    #[serde(deserialize_with = "crate::checked::finite_array")]
     pub homography: [f64; 9],
     /// `ideal` or `raw`: which pixels `homography` maps to.
     pub homography_pixels: String,
@@ -161,6 +184,7 @@ pub struct LidarCalibration {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_from_lidar: Option<PoseRecord>,
     pub poses_used: usize,
+    #[serde(deserialize_with = "crate::checked::non_negative")]
     pub heldout_rms_px: f64,
 }
 
@@ -172,9 +196,9 @@ pub struct CameraSpec {
     /// TF frame of the optical frame. Default: `<name>_optical_frame`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_id: Option<String>,
-    #[serde(deserialize_with = "positive_u32")]
+    #[serde(deserialize_with = "camera_side")]
     pub width: u32,
-    #[serde(deserialize_with = "positive_u32")]
+    #[serde(deserialize_with = "camera_side")]
     pub height: u32,
     /// Intrinsics, if known. Without them only homographies can be calibrated.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -186,11 +210,19 @@ pub struct CameraSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub source: Option<String>,
     /// Frame rate when recording. Default: 10.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::positive_opt"
+    )]
     pub fps: Option<f64>,
     /// Seconds from exposure to the frame being readable (`lidarcam run` subtracts it from the
     /// arrival time). Default: 0 for an image folder, one frame period for a V4L2 device.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::non_negative_opt"
+    )]
     pub latency_s: Option<f64>,
     /// Image topic as `ros2 topic list` shows it: the raw one (`/camera/color/image_raw`) or
     /// its `/compressed` sibling (`/usb_cam/image_raw/compressed`); either names both (see
@@ -282,6 +314,7 @@ pub struct Lidar3dCalibration {
     pub shots_used: usize,
     pub corners_used: usize,
     /// Reprojection error of the matched corners under the fit.
+    #[serde(deserialize_with = "crate::checked::non_negative")]
     pub reprojection_rms_px: f64,
 }
 
@@ -292,10 +325,10 @@ pub struct Lidar3dCalibration {
 pub struct CheckerboardSpec {
     pub inner_cols: usize,
     pub inner_rows: usize,
-    #[serde(deserialize_with = "positive")]
+    #[serde(deserialize_with = "crate::checked::positive")]
     pub square_m: f64,
     /// Light border around the squares, metres. Default 0.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::checked::non_negative")]
     pub margin_m: f64,
 }
 
@@ -390,9 +423,24 @@ fn topic_problem(topic: &str) -> Option<String> {
 impl Rig {
     /// Parses and checks a rig from TOML text; `path` is only used in messages.
     pub fn from_toml_str(src: &str, path: &Path) -> Result<Rig, RigError> {
-        let rig: Rig = toml::from_str(src).map_err(|source| RigError::Parse {
-            path: path.into(),
-            source,
+        let rig: Rig = toml::from_str(src).map_err(|source| {
+            // A value one of the number checks refused: say which key, on which line.
+            let at_key = source
+                .span()
+                .filter(|_| crate::checked::is_value_check(source.message()))
+                .and_then(|span| crate::checked::toml_key_at(src, span.start));
+            match at_key {
+                Some((key, line)) => RigError::Invalid {
+                    path: path.into(),
+                    key,
+                    line,
+                    reason: source.message().trim().to_string(),
+                },
+                None => RigError::Parse {
+                    path: path.into(),
+                    source,
+                },
+            }
         })?;
         rig.validate(src, path)?;
         Ok(rig)
@@ -478,6 +526,57 @@ impl Rig {
                     ),
                 ));
             }
+            let pixels = c.width as u64 * c.height as u64;
+            if pixels > MAX_CAMERA_PIXELS {
+                return Err(invalid(
+                    &format!("camera.{}.width", c.name),
+                    i,
+                    format!(
+                        "{} x {} is {pixels} pixels; at most {MAX_CAMERA_PIXELS} (50 megapixels)",
+                        c.width, c.height
+                    ),
+                ));
+            }
+        }
+        // Upper bounds the deserialiser does not know: the nth occurrence of the key among
+        // the sensors that give it, for its line.
+        let camera_fps = self.cameras.iter().filter_map(|c| c.fps.map(|v| (c, v)));
+        for (nth, (c, fps)) in camera_fps.enumerate() {
+            if fps > MAX_CAMERA_FPS {
+                return Err(invalid(
+                    &format!("camera.{}.fps", c.name),
+                    nth,
+                    format!("must be at most {MAX_CAMERA_FPS} frames per second, got {fps}"),
+                ));
+            }
+        }
+        let latencies = self
+            .base
+            .iter()
+            .filter_map(|b| b.latency_s.map(|v| ("base".to_string(), v)))
+            .chain(
+                self.cameras
+                    .iter()
+                    .filter_map(|c| c.latency_s.map(|v| (format!("camera.{}", c.name), v))),
+            );
+        for (nth, (owner, latency)) in latencies.enumerate() {
+            if latency > MAX_LATENCY_S {
+                return Err(invalid(
+                    &format!("{owner}.latency_s"),
+                    nth,
+                    format!("must be at most {MAX_LATENCY_S} seconds, got {latency}"),
+                ));
+            }
+        }
+        let bauds = self.lidars.iter().filter_map(|l| l.baud.map(|b| (l, b)));
+        for (nth, (l, baud)) in bauds.enumerate() {
+            if !(1..=MAX_BAUD).contains(&baud) {
+                return Err(invalid(
+                    &format!("lidar2d.{}.baud", l.name),
+                    nth,
+                    format!("must be from 1 to {MAX_BAUD}, got {baud}"),
+                ));
+            }
         }
         if let Some(l) = &self.lidar3d {
             for (key, pose) in [
@@ -550,17 +649,19 @@ impl Rig {
                 });
             }
         }
-        if let Some(b) = &self.checkerboard
-            && (b.inner_cols < 2 || b.inner_rows < 2 || b.margin_m < 0.0)
-        {
-            return Err(invalid(
-                "checkerboard.inner_cols",
-                0,
-                format!(
-                    "a checkerboard needs at least 2 x 2 inner corners and a margin >= 0, got {} x {}, margin {}",
-                    b.inner_cols, b.inner_rows, b.margin_m
-                ),
-            ));
+        if let Some(b) = &self.checkerboard {
+            for (key, n) in [("inner_cols", b.inner_cols), ("inner_rows", b.inner_rows)] {
+                if !(2..=MAX_BOARD_CORNERS).contains(&n) {
+                    return Err(invalid(
+                        &format!("checkerboard.{key}"),
+                        0,
+                        format!(
+                            "a checkerboard needs 2 to {MAX_BOARD_CORNERS} inner corners a side, got {} x {}",
+                            b.inner_cols, b.inner_rows
+                        ),
+                    ));
+                }
+            }
         }
         if let Some(b) = &self.vboard {
             b.check()

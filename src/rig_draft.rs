@@ -839,6 +839,8 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
                 heading: None,
                 latency_s: None,
                 odom_topic: Some(topic.clone()),
+                max_linear_m_s: None,
+                max_angular_rad_s: None,
             });
         }
         None => d.header.push(

@@ -359,3 +359,92 @@ fn the_cli_reads_the_emulated_base() {
     let _ = emu.kill();
     let _ = emu.wait();
 }
+
+/// Mean forward speed of the odometry over the poses of the last `seconds` of a JSON pose
+/// list (`kobuki odom --json`): distance over time, independent of the driver's own `v_m_s`.
+fn mean_speed_over_last(poses: &[serde_json::Value], seconds: f64) -> f64 {
+    let t = |p: &serde_json::Value| p["firmware_time_s"].as_f64().unwrap();
+    let last = poses.last().unwrap();
+    let first = poses
+        .iter()
+        .find(|p| t(p) >= t(last) - seconds)
+        .unwrap();
+    let d = |p: &serde_json::Value| p["distance_m"].as_f64().unwrap();
+    (d(last) - d(first)) / (t(last) - t(first))
+}
+
+#[test]
+fn the_cli_clamps_a_fast_command_to_the_base_limit_and_refuses_absurd_ones() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let emu = emulator("kobuki-clamp-cli", |_| {});
+    let link = emu.link().to_str().unwrap().to_string();
+    // 1e300 and inf are not speeds: refused before the base is opened.
+    for (option, value) in [("--linear", "1e300"), ("--angular", "inf"), ("--linear", "nan")] {
+        let (ok, _, stderr) = lidarcam(&["kobuki", "odom", "--port", &link, option, value]);
+        assert!(!ok);
+        assert!(stderr.contains(option) && stderr.contains(value), "{stderr}");
+        assert!(!stderr.contains("panicked at"), "{stderr}");
+    }
+    assert_eq!(emu.stats().base_control, 0, "nothing was sent");
+    // 2 m/s: driven at the Kobuki's 0.7, with a warning and `clamped` in the JSON.
+    let (ok, stdout, stderr) = lidarcam(&[
+        "kobuki", "odom", "--port", &link, "--json", "--duration", "2.5", "--linear", "2",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("warning") && stderr.contains("0.7"), "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["clamped"], true);
+    assert!((v["linear_m_s"].as_f64().unwrap() - 0.7).abs() < 1e-9);
+    assert!((v["limits"]["max_linear_m_s"].as_f64().unwrap() - 0.7).abs() < 1e-9);
+    let poses = v["poses"].as_array().unwrap();
+    // Up to speed after 0.7 s at 1 m/s^2: the last second is at the limit.
+    let speed = mean_speed_over_last(poses, 1.0);
+    assert!((speed - 0.7).abs() < 0.03, "{speed} m/s");
+    let stats = emu.stats();
+    assert_eq!(stats.last_command, (700, 0));
+    // The emulator's own clamp had nothing to do: the driver sent the limit.
+    assert_eq!(stats.base_control_clamped, 0);
+}
+
+#[test]
+fn the_driver_and_the_emulator_hold_every_command_to_the_limits() {
+    use lidarcam::kobuki::VelocityLimits;
+    use lidarcam::kobuki::protocol::base_control;
+    let _exclusive = crate::common::cpu_exclusive();
+    let emu = emulator("kobuki-clamp-lib", |_| {});
+    let mut c = KobukiConfig::new(emu.link().to_str().unwrap());
+    c.limits = VelocityLimits {
+        max_linear_m_s: 0.3,
+        max_angular_rad_s: 1.0,
+    };
+    let mut base = Kobuki::connect(c).unwrap();
+    assert!(!base.set_velocity(0.2, 0.5).unwrap());
+    assert!(base.set_velocity(0.6, 0.0).unwrap());
+    assert!(base.set_velocity(f64::NAN, 0.0).unwrap());
+    assert_eq!(base.stats().velocity_clamped, 2);
+    // A raw command past the driver's clamp (3 m/s): the emulated base drives at its own
+    // limit, a Kobuki's 0.7 m/s, as measured by its true path.
+    let raw = base_control(3.0, 0.0, 0.230);
+    let start = base.odometry().firmware_time_s;
+    let mut poses = Vec::new();
+    while poses.last().is_none_or(|p: &lidarcam::kobuki::OdomEstimate| {
+        p.firmware_time_s - start < 2.5
+    }) {
+        base.command(raw).unwrap();
+        for _ in 0..5 {
+            poses.push(base.next_odometry().unwrap().odom);
+        }
+    }
+    base.set_velocity(0.0, 0.0).unwrap();
+    let stats = emu.stats();
+    assert!(stats.base_control_clamped > 0);
+    // Over the last second (up to speed after 0.7 s at 1 m/s^2): the limit, not 3 m/s.
+    let last = poses.last().unwrap();
+    let first = poses
+        .iter()
+        .find(|p| p.firmware_time_s >= last.firmware_time_s - 1.0)
+        .unwrap();
+    let speed =
+        (last.distance_m - first.distance_m) / (last.firmware_time_s - first.firmware_time_s);
+    assert!((speed - 0.7).abs() < 0.03, "{speed} m/s");
+}

@@ -10,6 +10,7 @@ mod contours;
 mod detection;
 mod devices;
 mod end_to_end;
+mod hostile_numbers;
 mod images;
 mod kobuki;
 mod live;

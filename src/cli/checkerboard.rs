@@ -80,21 +80,6 @@ fn load_gray(path: &std::path::Path) -> Result<(image::RgbImage, GrayF32)> {
     Ok((img.to_rgb8(), gray))
 }
 
-/// Parses `COLSxROWS` (inner corners).
-pub fn parse_board(s: &str) -> Result<(usize, usize), String> {
-    let (c, r) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("expected COLSxROWS such as 9x6, got `{s}`"))?;
-    let parse = |v: &str| {
-        v.trim()
-            .parse::<usize>()
-            .ok()
-            .filter(|n| *n >= 2)
-            .ok_or_else(|| format!("expected COLSxROWS with counts >= 2 such as 9x6, got `{s}`"))
-    };
-    Ok((parse(c)?, parse(r)?))
-}
-
 /// `lidarcam calibrate intrinsics`.
 pub fn run_calibrate_intrinsics(
     images: Vec<PathBuf>,

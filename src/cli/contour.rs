@@ -9,7 +9,12 @@ use serde_json::json;
 use lidarcam::contour::{ContourDetector, Detection, LabelOptions, paper_label};
 use lidarcam::image_decode::read_image_file;
 
+use crate::cli::values::{count_in, number_in, number_in_f32};
 use crate::print_json;
+
+/// Highest Canny threshold: the largest gradient magnitude imageproc's Sobel kernels give an
+/// 8-bit image is 4 x 255 x sqrt(2), about 1442.
+const MAX_CANNY: f32 = 1500.0;
 
 #[derive(Subcommand)]
 pub enum ContourCommand {
@@ -25,7 +30,7 @@ pub enum ContourCommand {
         out: Option<PathBuf>,
         /// Probability above which a thinned pixel is an outline (default: the ODS threshold
         /// of the shipped model on its validation set).
-        #[arg(long, default_value_t = 0.2)]
+        #[arg(long, default_value_t = 0.2, value_parser = number_in_f32(0.0, 1.0))]
         threshold: f32,
         #[arg(long)]
         json: bool,
@@ -38,7 +43,7 @@ pub enum ContourCommand {
         #[arg(long)]
         model: Option<PathBuf>,
         /// Use only the first N images.
-        #[arg(long)]
+        #[arg(long, value_parser = count_in(1usize, usize::MAX))]
         limit: Option<usize>,
         #[arg(long)]
         json: bool,
@@ -51,22 +56,25 @@ pub enum ContourCommand {
         #[arg(long)]
         out: PathBuf,
         /// Pixels at least this saturated (HSV, 0-1) are object pixels.
-        #[arg(long, default_value_t = 0.4)]
+        #[arg(long, default_value_t = 0.4, value_parser = number_in_f32(0.0, 1.0))]
         min_saturation: f32,
         /// Also take pixels farther than --background-distance from this colour: R,G,B.
         #[arg(long, value_parser = parse_rgb)]
         background: Option<[u8; 3]>,
-        #[arg(long, default_value_t = 60.0)]
+        /// RGB distance, 0 to 442 (the cube's diagonal).
+        #[arg(long, default_value_t = 60.0, value_parser = number_in_f32(0.0, 442.0))]
         background_distance: f32,
-        #[arg(long, default_value_t = 20.0)]
+        /// Canny's low gradient threshold, 0 to 1500 (at most --canny-high).
+        #[arg(long, default_value_t = 20.0, value_parser = number_in_f32(0.0, MAX_CANNY))]
         canny_low: f32,
-        #[arg(long, default_value_t = 50.0)]
+        /// Canny's high gradient threshold, 0 to 1500 (at least --canny-low).
+        #[arg(long, default_value_t = 50.0, value_parser = number_in_f32(0.0, MAX_CANNY))]
         canny_high: f32,
-        /// Radius of the morphological closing, pixels.
-        #[arg(long, default_value_t = 2)]
+        /// Radius of the morphological closing, pixels (0 to 50).
+        #[arg(long, default_value_t = 2, value_parser = count_in(0u8, 50))]
         close_radius: u8,
-        /// Smallest object kept, pixels.
-        #[arg(long, default_value_t = 60.0)]
+        /// Smallest object kept, pixels (0 to 1e9).
+        #[arg(long, default_value_t = 60.0, value_parser = number_in(0.0, 1e9))]
         min_area: f64,
         /// Also write the filled objects (255 on 0) here.
         #[arg(long)]
@@ -169,10 +177,6 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
             filled,
             json,
         } => {
-            if !(0.0..=1.0).contains(&min_saturation) {
-                bail!("--min-saturation must be in [0, 1], got {min_saturation}");
-            }
-            let img = read_image_file(&image)?.into_rgb8();
             let opts = LabelOptions {
                 min_saturation,
                 background,
@@ -183,6 +187,10 @@ pub fn run(cmd: ContourCommand) -> Result<()> {
                 min_area,
                 ..LabelOptions::default()
             };
+            if let Some(problem) = opts.problem() {
+                bail!("{problem}");
+            }
+            let img = read_image_file(&image)?.into_rgb8();
             let r = paper_label(&img, &opts);
             r.label
                 .save(&out)

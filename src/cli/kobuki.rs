@@ -3,16 +3,23 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use serde_json::json;
 
 use lidarcam::devices::kobuki::{Kobuki, KobukiConfig, KobukiError};
 use lidarcam::devices::kobuki_emulator::{self, KobukiEmulatorConfig};
-use lidarcam::kobuki::HeadingSource;
+use lidarcam::kobuki::{HeadingSource, OdometryConfig, VelocityLimits};
+use lidarcam::rig::Rig;
 
 use crate::cli::lidar::{FaultArgs, interrupted, wait_for};
+use crate::cli::values::{MAX_RUN_SECONDS, count_in, number_in, positive_up_to, probability};
 use crate::print_json;
+
+/// Hard bounds of `--linear` and `--angular`: beyond them a number is a typo, not a speed
+/// to clamp (a Kobuki is rated 0.7 m/s and 180 deg/s).
+const MAX_LINEAR_ARG_M_S: f64 = 10.0;
+const MAX_ANGULAR_ARG_RAD_S: f64 = 20.0;
 
 #[derive(Subcommand)]
 pub enum KobukiCommand {
@@ -27,23 +34,31 @@ pub enum KobukiCommand {
     Odom {
         #[arg(long)]
         port: String,
-        /// Stop after this many seconds (default: until Ctrl-C or --count).
-        #[arg(long)]
+        /// Stop after this many seconds (default: until Ctrl-C or --count; at most 30 days).
+        #[arg(long, value_parser = positive_up_to(MAX_RUN_SECONDS))]
         duration: Option<f64>,
         /// Stop after this many poses.
-        #[arg(long)]
+        #[arg(long, value_parser = count_in(1usize, usize::MAX))]
         count: Option<usize>,
-        /// Drive at this linear velocity meanwhile, m/s (stopped at the end).
-        #[arg(long, default_value_t = 0.0)]
+        /// Drive at this linear velocity meanwhile, m/s (stopped at the end): -10 to 10,
+        /// then clamped to the base's `max_linear_m_s` (Kobuki: 0.7).
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true,
+              value_parser = number_in(-MAX_LINEAR_ARG_M_S, MAX_LINEAR_ARG_M_S))]
         linear: f64,
-        /// ...and this angular velocity, rad/s.
-        #[arg(long, default_value_t = 0.0)]
+        /// ...and this angular velocity, rad/s: -20 to 20, then clamped to the base's
+        /// `max_angular_rad_s` (Kobuki: pi).
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true,
+              value_parser = number_in(-MAX_ANGULAR_ARG_RAD_S, MAX_ANGULAR_ARG_RAD_S))]
         angular: f64,
+        /// Take the base's velocity limits (`[base] max_linear_m_s`, `max_angular_rad_s`),
+        /// wheel base and encoder scale from this rig (default: a Kobuki's).
+        #[arg(long)]
+        rig: Option<PathBuf>,
         /// Heading from the gyro (default, as kobuki_node) or the encoders.
         #[arg(long, value_parser = parse_heading, default_value = "gyro")]
         heading: HeadingSource,
         /// Print a line every N poses (50 Hz feedback: 10 prints 5 a second).
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = count_in(1usize, usize::MAX))]
         every: usize,
         /// One JSON object at the end: every pose and the driver's counters.
         #[arg(long)]
@@ -56,14 +71,14 @@ pub enum KobukiCommand {
         link: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Stop after this many seconds (default: until Ctrl-C).
-        #[arg(long)]
+        /// Stop after this many seconds (default: until Ctrl-C; at most 30 days).
+        #[arg(long, value_parser = positive_up_to(MAX_RUN_SECONDS))]
         duration: Option<f64>,
-        /// Fraction of wheel travel the ground does not take.
-        #[arg(long, default_value_t = 0.0)]
+        /// Fraction of wheel travel the ground does not take (0 to 1).
+        #[arg(long, default_value_t = 0.0, value_parser = probability)]
         slip: f64,
-        /// Relative noise of each wheel's speed.
-        #[arg(long, default_value_t = 0.01)]
+        /// Relative noise of each wheel's speed (0 to 1).
+        #[arg(long, default_value_t = 0.01, value_parser = probability)]
         wheel_noise: f64,
         #[command(flatten)]
         faults: FaultArgs,
@@ -114,12 +129,35 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
             count,
             linear,
             angular,
+            rig,
             heading,
             every,
             json,
         } => {
             let mut config = KobukiConfig::new(&port);
+            if let Some(path) = &rig {
+                let rig = Rig::load(path)?;
+                let Some(b) = &rig.base else {
+                    bail!("rig file {} has no [base]", path.display());
+                };
+                config.odometry = OdometryConfig::from_base(b);
+                config.limits = VelocityLimits::from_base(b);
+            }
             config.odometry.heading = heading;
+            // Clamped here, once, so that the warning names the options; the driver would
+            // clamp (and warn) as well.
+            let command = config.limits.clamp(linear, angular);
+            if command.clamped {
+                eprintln!(
+                    "warning: --linear {linear} --angular {angular} is beyond the base's limits ({} m/s, {} rad/s): driving at {:.3} m/s, {:.3} rad/s",
+                    config.limits.max_linear_m_s,
+                    config.limits.max_angular_rad_s,
+                    command.linear_m_s,
+                    command.angular_rad_s
+                );
+            }
+            let limits = config.limits;
+            let (linear, angular) = (command.linear_m_s, command.angular_rad_s);
             let mut base = Kobuki::connect(config)?;
             base.set_interrupt(interrupted());
             let driving = linear != 0.0 || angular != 0.0;
@@ -178,6 +216,10 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
                 print_json(&json!({
                     "port": port,
                     "heading": heading,
+                    "linear_m_s": linear,
+                    "angular_rad_s": angular,
+                    "clamped": command.clamped,
+                    "limits": limits,
                     "poses": poses,
                     "stats": stats,
                 }))?;
@@ -208,8 +250,10 @@ pub fn run(cmd: KobukiCommand) -> Result<()> {
             let handle = kobuki_emulator::spawn(config)
                 .with_context(|| format!("creating the pseudo-terminal at {}", link.display()))?;
             eprintln!("emulating a Kobuki at {} (Ctrl-C to stop)", link.display());
-            wait_for(duration);
-            let stats = handle.stop();
+            wait_for(duration, || handle.is_finished());
+            let stats = handle
+                .finish()
+                .map_err(|m| anyhow::anyhow!("the Kobuki emulator failed: {m}"))?;
             eprintln!(
                 "sent {} frames, obeyed {} base-control commands, drove {:.2} m; {} junk bytes, {} dropped, {} stalls, {} hang-ups",
                 stats.frames_sent,

@@ -15,7 +15,17 @@ use lidarcam::lidar2d::LidarModel;
 use lidarcam::rig::Rig;
 use lidarcam::rplidar::decode_capture;
 
+use crate::cli::values::{
+    MAX_RUN_SECONDS, count_in, number_in, positive_up_to, probability,
+};
 use crate::{parse_model, print_json};
+
+/// Fastest serial line a USB adapter offers (the RPLiDAR S-series runs at 1 Mbaud).
+pub const MAX_BAUD: u32 = 4_000_000;
+/// Shortest period of a stall or hang-up: a link that is never up is a dead one.
+pub const MIN_FAULT_PERIOD_S: f64 = 0.01;
+/// Longest period or length of an injected fault, seconds (a day).
+pub const MAX_FAULT_S: f64 = 86400.0;
 
 #[derive(Subcommand)]
 pub enum LidarCommand {
@@ -23,7 +33,7 @@ pub enum LidarCommand {
     Info {
         #[arg(long)]
         port: String,
-        #[arg(long, default_value_t = 115_200)]
+        #[arg(long, default_value_t = 115_200, value_parser = count_in(1u32, MAX_BAUD))]
         baud: u32,
         #[arg(long)]
         json: bool,
@@ -32,14 +42,14 @@ pub enum LidarCommand {
     Scan {
         #[arg(long)]
         port: String,
-        #[arg(long, default_value_t = 115_200)]
+        #[arg(long, default_value_t = 115_200, value_parser = count_in(1u32, MAX_BAUD))]
         baud: u32,
         /// Scan mode id or name (default: the typical mode if decodable, else the fastest
         /// decodable one).
         #[arg(long)]
         mode: Option<String>,
-        /// Revolutions to read.
-        #[arg(long, default_value_t = 1)]
+        /// Revolutions to read (1 to 100000).
+        #[arg(long, default_value_t = 1, value_parser = count_in(1usize, 100_000))]
         count: usize,
         /// Also save every byte sent and received, in order, for `lidar decode`.
         #[arg(long)]
@@ -70,8 +80,8 @@ pub enum LidarCommand {
         serial: Option<String>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Stop after this many seconds (default: until Ctrl-C).
-        #[arg(long)]
+        /// Stop after this many seconds (default: until Ctrl-C; at most 30 days).
+        #[arg(long, value_parser = positive_up_to(MAX_RUN_SECONDS))]
         duration: Option<f64>,
         /// Angle fields of standard nodes with no return: `scattered` (out of sequence by
         /// several to tens of degrees, as real A1 firmware sends them) or `exact`.
@@ -79,7 +89,7 @@ pub enum LidarCommand {
         no_return_angles: String,
         /// Share of all nodes with no return (real A1 in a living room: 0.42); the room's own
         /// no-returns are made up to it, far returns lost first. 0 keeps the room's own.
-        #[arg(long, default_value_t = 0.42)]
+        #[arg(long, default_value_t = 0.42, value_parser = number_in(0.0, 0.99))]
         no_return_share: f64,
         #[command(flatten)]
         faults: FaultArgs,
@@ -89,23 +99,23 @@ pub enum LidarCommand {
 /// Faults an emulator injects (the same for every device).
 #[derive(clap::Args, Debug, Clone)]
 pub struct FaultArgs {
-    /// Probability per written piece of data of a junk burst.
-    #[arg(long, default_value_t = 0.0)]
+    /// Probability per written piece of data of a junk burst (0 to 1).
+    #[arg(long, default_value_t = 0.0, value_parser = probability)]
     pub junk_rate: f64,
-    /// Probability that any byte of data is dropped.
-    #[arg(long, default_value_t = 0.0)]
+    /// Probability that any byte of data is dropped (0 to 1).
+    #[arg(long, default_value_t = 0.0, value_parser = probability)]
     pub drop_rate: f64,
-    /// Stall (send nothing) every S seconds of streaming...
-    #[arg(long)]
+    /// Stall (send nothing) every S seconds of streaming (0.01 to 86400)...
+    #[arg(long, value_parser = number_in(MIN_FAULT_PERIOD_S, MAX_FAULT_S))]
     pub stall_every: Option<f64>,
-    /// ...for this long.
-    #[arg(long, default_value_t = 3.0)]
+    /// ...for this long (0 to 86400).
+    #[arg(long, default_value_t = 3.0, value_parser = number_in(0.0, MAX_FAULT_S))]
     pub stall_for: f64,
-    /// Hang up every S seconds (the link disappears)...
-    #[arg(long)]
+    /// Hang up every S seconds (the link disappears; 0.01 to 86400)...
+    #[arg(long, value_parser = number_in(MIN_FAULT_PERIOD_S, MAX_FAULT_S))]
     pub hangup_every: Option<f64>,
-    /// ...and come back after this long.
-    #[arg(long, default_value_t = 1.0)]
+    /// ...and come back after this long (0 to 86400).
+    #[arg(long, default_value_t = 1.0, value_parser = number_in(0.0, MAX_FAULT_S))]
     pub down_for: f64,
 }
 
@@ -122,11 +132,13 @@ impl FaultArgs {
     }
 }
 
-/// Waits until Ctrl-C or `duration` seconds.
-pub fn wait_for(duration: Option<f64>) {
+/// Waits until Ctrl-C, `duration` seconds or `ended()` (an emulator's thread that stopped).
+pub fn wait_for(duration: Option<f64>, ended: impl Fn() -> bool) {
     let stop = interrupted();
     let start = Instant::now();
-    while !stop.load(Ordering::SeqCst) && duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
+    while !stop.load(Ordering::SeqCst)
+        && !ended()
+        && duration.is_none_or(|d| start.elapsed().as_secs_f64() < d)
     {
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -317,9 +329,6 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             no_return_share,
             faults,
         } => {
-            if !(0.0..1.0).contains(&no_return_share) {
-                bail!("--no-return-share must be in [0, 1), got {no_return_share}");
-            }
             let mut config = EmulatorConfig::new(&link, model);
             config.no_returns.share = no_return_share;
             config.no_returns.angles = if no_return_angles == "exact" {
@@ -350,8 +359,10 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                 model.name(),
                 link.display()
             );
-            wait_for(duration);
-            let stats = handle.stop();
+            wait_for(duration, || handle.is_finished());
+            let stats = handle
+                .finish()
+                .map_err(|m| anyhow::anyhow!("the RPLiDAR emulator failed: {m}"))?;
             eprintln!(
                 "served {} requests, sent {} samples in {} revolutions, {} junk bytes, {} dropped, {} hang-ups",
                 stats.requests,

@@ -11,6 +11,8 @@ use lidarcam::map::build::{ContourSource, MapConfig, MapReport, MapResult, build
 use lidarcam::map::write::write_map_outputs;
 use lidarcam::rig::Rig;
 
+use crate::cli::values::{count_in, number_in, positive_up_to};
+
 #[derive(clap::Args)]
 pub struct MapArgs {
     /// A calibrated rig (as `calibrate vboard` writes it).
@@ -27,14 +29,14 @@ pub struct MapArgs {
     /// The contour model (ONNX; default: the model built into lidarcam).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Voxel side of the merged point map, metres.
-    #[arg(long, default_value_t = 0.02)]
+    /// Voxel side of the merged point map, metres (0.001 to 10).
+    #[arg(long, default_value_t = 0.02, value_parser = number_in(0.001, 10.0))]
     pub voxel: f64,
     /// Keep objects seen in at least this many frames.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = count_in(1usize, usize::MAX))]
     pub min_frames: usize,
-    /// Largest gap between an image and the middle of a scan's sweep, seconds.
-    #[arg(long, default_value_t = 0.12)]
+    /// Largest gap between an image and the middle of a scan's sweep, seconds (at most 10).
+    #[arg(long, default_value_t = 0.12, value_parser = positive_up_to(10.0))]
     pub max_scan_gap: f64,
     /// Odometry topic (nav_msgs/msg/Odometry), instead of the rig's `odom_topic` (default
     /// `/odom`); `/tf` stands in when the log has none.
@@ -47,7 +49,7 @@ pub struct MapArgs {
     /// into this folder, to check the map by eye.
     #[arg(long)]
     pub frames_dir: Option<PathBuf>,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = count_in(1usize, usize::MAX))]
     pub frames_every: usize,
     /// Print one JSON object instead of the tables.
     #[arg(long)]

@@ -8,4 +8,5 @@ pub mod log;
 pub mod map;
 pub mod rig;
 pub mod run;
+pub mod values;
 pub mod vboard_log;

@@ -14,6 +14,7 @@ use lidarcam::rig::Rig;
 use lidarcam::sim::drive::DRIVE_START;
 
 use crate::cli::lidar::interrupted;
+use crate::cli::values::{MAX_FPS, MAX_RUN_SECONDS, positive_up_to};
 use crate::print_json;
 
 #[derive(Args)]
@@ -27,8 +28,9 @@ pub struct RunArgs {
     /// Build the map while driving and write it here on exit (needs a calibrated rig).
     #[arg(long)]
     map: Option<PathBuf>,
-    /// Stop after this many seconds (default: until Ctrl-C; 20 with --emulate).
-    #[arg(long)]
+    /// Stop after this many seconds (default: until Ctrl-C; 20 with --emulate; at most 30
+    /// days).
+    #[arg(long, value_parser = positive_up_to(MAX_RUN_SECONDS))]
     duration: Option<f64>,
     /// No hardware: emulators for every device (LiDARs and base on pseudo-terminals, the
     /// camera from the simulator), all in one simulated world; drives a short path, records
@@ -42,7 +44,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// With --emulate: the rendered camera's frame rate (rendering is slow on a small CPU).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, value_parser = positive_up_to(MAX_FPS))]
     camera_fps: f64,
     /// The contour detector's ONNX model (for --map; default: the model built into lidarcam).
     #[arg(long)]

@@ -51,6 +51,33 @@ impl Default for LabelOptions {
     }
 }
 
+impl LabelOptions {
+    /// Why these settings cannot run, if they cannot: imageproc's Canny asserts that the high
+    /// threshold is not below the low one (a panic, not an error), so it is refused here.
+    pub fn problem(&self) -> Option<String> {
+        let finite = [
+            self.min_saturation,
+            self.min_value,
+            self.background_distance,
+            self.canny_low,
+            self.canny_high,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+            && self.min_area.is_finite();
+        if !finite {
+            return Some(format!("every setting must be a finite number: {self:?}"));
+        }
+        if self.canny_high < self.canny_low {
+            return Some(format!(
+                "--canny-high {} is below --canny-low {}: the high threshold must be at least the low one",
+                self.canny_high, self.canny_low
+            ));
+        }
+        None
+    }
+}
+
 /// One labelled object: its traced outline and size.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Region {

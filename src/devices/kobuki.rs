@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use serialport::SerialPort;
 
 use crate::devices::{is_gone, now_s};
+use crate::kobuki::limits::VelocityLimits;
 use crate::kobuki::odometry::{OdomEstimate, Odometry, OdometryConfig};
 use crate::kobuki::protocol::{
     BasicSensorData, Command, ControllerGains, Feedback, FrameDecoder, FrameStats, InertialData,
@@ -39,6 +40,8 @@ pub struct KobukiConfig {
     pub latency_s: f64,
     /// How long to keep trying to reconnect before giving up.
     pub reconnect_timeout: Duration,
+    /// The fastest [`Kobuki::set_velocity`] drives (the rig's `[base]` limits).
+    pub limits: VelocityLimits,
 }
 
 impl KobukiConfig {
@@ -49,6 +52,7 @@ impl KobukiConfig {
             odometry: OdometryConfig::kobuki(),
             latency_s: 0.001,
             reconnect_timeout: Duration::from_secs(30),
+            limits: VelocityLimits::default(),
         }
     }
 }
@@ -155,6 +159,8 @@ pub struct KobukiStats {
     /// counters had restarted).
     pub odometry_restarts: u64,
     pub commands_sent: u64,
+    /// Velocity commands brought within the base's limits.
+    pub velocity_clamped: u64,
 }
 
 /// Maps the firmware's millisecond clock to host time. Every frame's arrival is its send time
@@ -207,6 +213,7 @@ impl std::ops::Add for KobukiStats {
             silences: self.silences + b.silences,
             odometry_restarts: self.odometry_restarts + b.odometry_restarts,
             commands_sent: self.commands_sent + b.commands_sent,
+            velocity_clamped: self.velocity_clamped + b.velocity_clamped,
         }
     }
 }
@@ -228,6 +235,8 @@ pub struct Kobuki {
     interrupt: Option<Arc<AtomicBool>>,
     /// The last frame's items that are not odometry (versions, gains), for requests.
     extras: Vec<Feedback>,
+    /// The last velocity request warned about as clamped (bits of v and w).
+    last_clamp_warned: Option<(u64, u64)>,
 }
 
 fn open_port(config: &KobukiConfig) -> Result<Box<dyn SerialPort>, KobukiError> {
@@ -258,6 +267,7 @@ impl Kobuki {
             last_seen: None,
             interrupt: None,
             extras: Vec::new(),
+            last_clamp_warned: None,
         };
         base.await_feedback()?;
         Ok(base)
@@ -468,12 +478,36 @@ impl Kobuki {
             })
     }
 
-    /// Drives at `v` m/s and `w` rad/s (the reference's speed and radius mapping). The base
-    /// keeps the last command: send it again at least every 0.6 s, as kobuki_node's timeout
-    /// expects, and stop with `set_velocity(0, 0)`.
-    pub fn set_velocity(&mut self, v: f64, w: f64) -> Result<(), KobukiError> {
-        let c = base_control(v, w, self.config.odometry.wheel_base_m);
-        self.send(&[c])
+    /// Drives at `v` m/s and `w` rad/s (the reference's speed and radius mapping), clamped to
+    /// the configured limits ([`VelocityLimits::clamp`]): returns whether it was. A clamped
+    /// request is warned about once (not at every resend). The base keeps the last command:
+    /// send it again at least every 0.6 s, as kobuki_node's timeout expects, and stop with
+    /// `set_velocity(0, 0)`.
+    pub fn set_velocity(&mut self, v: f64, w: f64) -> Result<bool, KobukiError> {
+        let c = self.config.limits.clamp(v, w);
+        if c.clamped {
+            self.stats.velocity_clamped += 1;
+            // Bitwise, so that a NaN request compares equal to itself.
+            let request = (v.to_bits(), w.to_bits());
+            if self.last_clamp_warned != Some(request) {
+                self.last_clamp_warned = Some(request);
+                ::log::warn!(
+                    "{}: velocity {v} m/s, {w} rad/s is beyond the base's limits ({} m/s, {} rad/s): driving at {:.3} m/s, {:.3} rad/s",
+                    self.config.port,
+                    self.config.limits.max_linear_m_s,
+                    self.config.limits.max_angular_rad_s,
+                    c.linear_m_s,
+                    c.angular_rad_s
+                );
+            }
+        }
+        let command = base_control(
+            c.linear_m_s,
+            c.angular_rad_s,
+            self.config.odometry.wheel_base_m,
+        );
+        self.send(&[command])?;
+        Ok(c.clamped)
     }
 
     /// Sends any command (sound, outputs, gains).

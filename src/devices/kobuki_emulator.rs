@@ -18,6 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::devices::pty::{Faults, Pty, write_all};
+use crate::kobuki::limits::VelocityLimits;
 use crate::kobuki::protocol::{
     BasicSensorData, Command, ControllerGains, Feedback, FrameDecoder, FrameStats, InertialData,
     Version, decode_commands, encode_feedback, request, wheel_speeds,
@@ -70,6 +71,9 @@ pub struct KobukiEmulatorConfig {
     pub faults: Faults,
     /// The world's robot track; a new one at the origin when `None`.
     pub track: Option<RobotTrack>,
+    /// The fastest the wheels follow a base-control command: a faster one is driven at the
+    /// limits, as a base's firmware would hold it (the rig's `[base]` limits).
+    pub limits: VelocityLimits,
     /// Simulated time runs this many times faster than the wall clock (frames, wheels and the
     /// firmware clock alike), for tests of long paths. Only for a base alone: the track's
     /// readers keep the wall clock.
@@ -97,6 +101,7 @@ impl KobukiEmulatorConfig {
             seed: 1,
             faults: Faults::default(),
             track: None,
+            limits: VelocityLimits::default(),
             time_scale: 1.0,
         }
     }
@@ -108,6 +113,8 @@ pub struct KobukiEmulatorStats {
     pub frames_sent: u64,
     /// Command sub-payloads received, by kind.
     pub base_control: u64,
+    /// Base-control commands beyond the limits, driven at the limits instead.
+    pub base_control_clamped: u64,
     pub request_extra: u64,
     pub sounds: u64,
     pub other_commands: u64,
@@ -152,6 +159,20 @@ impl KobukiEmulatorHandle {
         self.stats()
     }
 
+    /// Whether the emulator's thread has ended (it runs until stopped, unless it failed).
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Stops the emulator; its counts, or the message of the panic that ended its thread.
+    pub fn finish(mut self) -> Result<KobukiEmulatorStats, String> {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            t.join().map_err(crate::devices::pty::panic_message)?;
+        }
+        Ok(self.stats())
+    }
+
     fn shutdown(&mut self) {
         self.stop.store(true, Ordering::SeqCst);
         if let Some(t) = self.thread.take() {
@@ -170,6 +191,7 @@ impl Drop for KobukiEmulatorHandle {
 pub fn spawn(config: KobukiEmulatorConfig) -> std::io::Result<KobukiEmulatorHandle> {
     let stop = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(Mutex::new(KobukiEmulatorStats::default()));
+    config.faults.check()?;
     let pty = Pty::open(&config.link, Duration::from_millis(1))?;
     let link = config.link.clone();
     let track = config
@@ -361,9 +383,15 @@ impl Base {
                 speed_mm_s,
                 radius_mm,
             } => {
-                self.target = wheel_speeds(speed_mm_s, radius_mm, self.config.wheels.wheel_base_m);
+                let b = self.config.wheels.wheel_base_m;
+                let (target, clamped) = self
+                    .config
+                    .limits
+                    .clamp_wheels(wheel_speeds(speed_mm_s, radius_mm, b), b);
+                self.target = target;
                 self.with_stats(|s| {
                     s.base_control += 1;
+                    s.base_control_clamped += clamped as u64;
                     s.last_command = (speed_mm_s, radius_mm);
                 });
             }

@@ -8,6 +8,18 @@ use std::time::Duration;
 use rand::Rng;
 use serialport::{SerialPort, TTYPort};
 
+/// Longest fault period or length, seconds (a day).
+pub const MAX_FAULT_SECONDS: f64 = 86400.0;
+
+/// The message of a thread's panic, from `JoinHandle::join`'s error.
+pub(crate) fn panic_message(payload: Box<dyn std::any::Any + Send>) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
+}
+
 /// Faults to inject, for tests of a driver's resilience.
 #[derive(Debug, Clone, Default)]
 pub struct Faults {
@@ -32,6 +44,47 @@ pub struct FaultCounts {
 }
 
 impl Faults {
+    /// Why these faults cannot be injected, if they cannot: probabilities outside [0, 1],
+    /// periods that are not positive and finite, lengths that are negative or not finite.
+    /// (`Duration::from_secs_f64` panics on those, in the emulator's thread.)
+    pub fn problem(&self) -> Option<String> {
+        for (name, p) in [("junk rate", self.junk_rate), ("drop rate", self.drop_rate)] {
+            if !(0.0..=1.0).contains(&p) {
+                return Some(format!("the {name} must be a probability in [0, 1], got {p}"));
+            }
+        }
+        for (name, period) in [
+            ("stall period", self.stall_every_s),
+            ("hang-up period", self.hangup_every_s),
+        ] {
+            if let Some(s) = period
+                && !(s.is_finite() && s > 0.0 && s <= MAX_FAULT_SECONDS)
+            {
+                return Some(format!(
+                    "the {name} must be in (0, {MAX_FAULT_SECONDS}] seconds, got {s}"
+                ));
+            }
+        }
+        for (name, s) in [
+            ("stall length", self.stall_for_s),
+            ("down time", self.down_for_s),
+        ] {
+            if !(s.is_finite() && (0.0..=MAX_FAULT_SECONDS).contains(&s)) {
+                return Some(format!(
+                    "the {name} must be in [0, {MAX_FAULT_SECONDS}] seconds, got {s}"
+                ));
+            }
+        }
+        None
+    }
+
+    /// [`Faults::problem`] as the error an emulator's `spawn` returns.
+    pub(crate) fn check(&self) -> std::io::Result<()> {
+        match self.problem() {
+            Some(p) => Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, p)),
+            None => Ok(()),
+        }
+    }
     /// Applies the junk and drop faults to one piece of data about to be written.
     pub fn corrupt(&self, bytes: Vec<u8>, rng: &mut impl Rng) -> (Vec<u8>, FaultCounts) {
         let mut counts = FaultCounts::default();

@@ -157,6 +157,20 @@ impl EmulatorHandle {
         self.stats()
     }
 
+    /// Whether the emulator's thread has ended (it runs until stopped, unless it failed).
+    pub fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Stops the emulator; its counts, or the message of the panic that ended its thread.
+    pub fn finish(mut self) -> Result<EmulatorStats, String> {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            t.join().map_err(crate::devices::pty::panic_message)?;
+        }
+        Ok(self.stats())
+    }
+
     fn shutdown(&mut self) {
         self.stop.store(true, Ordering::SeqCst);
         if let Some(t) = self.thread.take() {
@@ -214,6 +228,7 @@ fn identity(model: LidarModel, spec: &ModelSpec) -> (u8, (u8, u8), u8, Vec<Emula
 pub fn spawn(config: EmulatorConfig) -> std::io::Result<EmulatorHandle> {
     let stop = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(Mutex::new(EmulatorStats::default()));
+    config.faults.check()?;
     let pty = Pty::open(&config.link, Duration::from_millis(5))?;
     let link = config.link.clone();
     let thread = {

@@ -103,11 +103,14 @@ impl EmulatedWorld {
             heading: None,
             latency_s: None,
             odom_topic: None,
+            max_linear_m_s: None,
+            max_angular_rad_s: None,
         });
         let base_link = link_dir.join("base");
         let mut kc = KobukiEmulatorConfig::new(&base_link);
         kc.wheels.wheel_base_m = base_spec.wheel_base_m;
         kc.wheels.ticks_per_metre = base_spec.ticks_per_metre;
+        kc.limits = crate::kobuki::VelocityLimits::from_base(&base_spec);
         kc.seed = options.seed;
         kc.faults = options.base_faults.clone();
         kc.track = Some(track.clone());

@@ -548,6 +548,7 @@ pub fn run(rig: &Rig, mut config: RunConfig, stop: Arc<AtomicBool>) -> Result<Ru
             })?;
             let mut c = KobukiConfig::new(&port);
             c.odometry = OdometryConfig::from_base(b);
+            c.limits = crate::kobuki::VelocityLimits::from_base(b);
             if let Some(l) = b.latency_s {
                 c.latency_s = l;
             }
