@@ -32,7 +32,9 @@ pub fn finite<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     if v.is_finite() {
         Ok(v)
     } else {
-        Err(D::Error::custom(format!("must be a finite number, got {v}")))
+        Err(D::Error::custom(format!(
+            "must be a finite number, got {v}"
+        )))
     }
 }
 

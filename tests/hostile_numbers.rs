@@ -86,67 +86,352 @@ fn every_subcommand_refuses_bad_numbers_by_option_and_range() {
     let real = "a finite number in";
     let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
         // The cases.
-        (vec!["sim", "vboard", "--rig", rig, "--out", out, "--scans", "4000000000"], vec!["--scans", "1 to 1000"]),
-        (vec!["sim", "checkerboard", "--out", out, "--duration", "1e6"], vec!["--duration", "(0, 10]"]),
-        (vec!["calibrate", "intrinsics", "--images", none, "--board", "100000x100000"], vec!["--board", "2 to 64"]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--canny-high", "5"], vec!["--canny-high 5", "--canny-low 20"]),
-        (vec!["lidar", "emulate", "--link", link, "--hangup-every", "nan"], vec!["--hangup-every", real]),
-        (vec!["lidar", "emulate", "--link", link, "--hangup-every=-1"], vec!["--hangup-every", real]),
-        (vec!["lidar", "emulate", "--link", link, "--hangup-every", "1e300"], vec!["--hangup-every", "86400"]),
-        (vec!["kobuki", "odom", "--port", link, "--linear", "1e300"], vec!["--linear", "[-10, 10]"]),
-        (vec!["kobuki", "odom", "--port", link, "--angular", "inf"], vec!["--angular", "[-20, 20]"]),
+        (
+            vec![
+                "sim",
+                "vboard",
+                "--rig",
+                rig,
+                "--out",
+                out,
+                "--scans",
+                "4000000000",
+            ],
+            vec!["--scans", "1 to 1000"],
+        ),
+        (
+            vec!["sim", "checkerboard", "--out", out, "--duration", "1e6"],
+            vec!["--duration", "(0, 10]"],
+        ),
+        (
+            vec![
+                "calibrate",
+                "intrinsics",
+                "--images",
+                none,
+                "--board",
+                "100000x100000",
+            ],
+            vec!["--board", "2 to 64"],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--canny-high",
+                "5",
+            ],
+            vec!["--canny-high 5", "--canny-low 20"],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--hangup-every", "nan"],
+            vec!["--hangup-every", real],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--hangup-every=-1"],
+            vec!["--hangup-every", real],
+        ),
+        (
+            vec![
+                "lidar",
+                "emulate",
+                "--link",
+                link,
+                "--hangup-every",
+                "1e300",
+            ],
+            vec!["--hangup-every", "86400"],
+        ),
+        (
+            vec!["kobuki", "odom", "--port", link, "--linear", "1e300"],
+            vec!["--linear", "[-10, 10]"],
+        ),
+        (
+            vec!["kobuki", "odom", "--port", link, "--angular", "inf"],
+            vec!["--angular", "[-20, 20]"],
+        ),
         // demo
-        (vec!["demo", "--out", out, "--poses", "0"], vec!["--poses", "1 to 200"]),
-        (vec!["demo", "--out", out, "--drive-seconds", "nan"], vec!["--drive-seconds", real]),
+        (
+            vec!["demo", "--out", out, "--poses", "0"],
+            vec!["--poses", "1 to 200"],
+        ),
+        (
+            vec!["demo", "--out", out, "--drive-seconds", "nan"],
+            vec!["--drive-seconds", real],
+        ),
         // sim
-        (vec!["sim", "intrinsics", "--out", out, "--views", "1000000"], vec!["--views", "1 to 200"]),
-        (vec!["sim", "checkerboard", "--out", out, "--duration=-1"], vec!["--duration", "(0, 10]"]),
-        (vec!["sim", "contours", "--out", out, "--count", "0"], vec!["--count", "1 to 100000"]),
-        (vec!["sim", "drive", "--rig", rig, "--out", log, "--seconds", "inf"], vec!["--seconds", "(0, 3600]"]),
-        (vec!["sim", "drive", "--rig", rig, "--out", log, "--fps", "0"], vec!["--fps", "(0, 60]"]),
-        (vec!["sim", "vboard", "--rig", rig, "--out", out, "--poses", "100000"], vec!["--poses", "1 to 200"]),
-        (vec!["sim", "vboard", "--rig", rig, "--log", log, "--fps", "nan"], vec!["--fps", real]),
-        (vec!["sim", "vboard", "--rig", rig, "--out", out, "--poses", "200", "--scans", "1000"], vec!["--poses 200", "--scans 1000", "10000"]),
+        (
+            vec!["sim", "intrinsics", "--out", out, "--views", "1000000"],
+            vec!["--views", "1 to 200"],
+        ),
+        (
+            vec!["sim", "checkerboard", "--out", out, "--duration=-1"],
+            vec!["--duration", "(0, 10]"],
+        ),
+        (
+            vec!["sim", "contours", "--out", out, "--count", "0"],
+            vec!["--count", "1 to 100000"],
+        ),
+        (
+            vec![
+                "sim",
+                "drive",
+                "--rig",
+                rig,
+                "--out",
+                log,
+                "--seconds",
+                "inf",
+            ],
+            vec!["--seconds", "(0, 3600]"],
+        ),
+        (
+            vec!["sim", "drive", "--rig", rig, "--out", log, "--fps", "0"],
+            vec!["--fps", "(0, 60]"],
+        ),
+        (
+            vec![
+                "sim", "vboard", "--rig", rig, "--out", out, "--poses", "100000",
+            ],
+            vec!["--poses", "1 to 200"],
+        ),
+        (
+            vec!["sim", "vboard", "--rig", rig, "--log", log, "--fps", "nan"],
+            vec!["--fps", real],
+        ),
+        (
+            vec![
+                "sim", "vboard", "--rig", rig, "--out", out, "--poses", "200", "--scans", "1000",
+            ],
+            vec!["--poses 200", "--scans 1000", "10000"],
+        ),
         // calibrate
-        (vec!["calibrate", "intrinsics", "--images", none, "--square", "nan"], vec!["--square", real]),
-        (vec!["calibrate", "checkerboard", "--rig", rig, "--cloud", none, "--image", none, "--window", "inf"], vec!["--window", real]),
-        (vec!["calibrate", "vboard", "--rig", rig, "--log", log, "--scans", "0"], vec!["--scans", "1 to 1000"]),
+        (
+            vec![
+                "calibrate",
+                "intrinsics",
+                "--images",
+                none,
+                "--square",
+                "nan",
+            ],
+            vec!["--square", real],
+        ),
+        (
+            vec![
+                "calibrate",
+                "checkerboard",
+                "--rig",
+                rig,
+                "--cloud",
+                none,
+                "--image",
+                none,
+                "--window",
+                "inf",
+            ],
+            vec!["--window", real],
+        ),
+        (
+            vec![
+                "calibrate",
+                "vboard",
+                "--rig",
+                rig,
+                "--log",
+                log,
+                "--scans",
+                "0",
+            ],
+            vec!["--scans", "1 to 1000"],
+        ),
         // record, map, run
-        (vec!["record", "--rig", rig, "--out", log, "--duration", "nan"], vec!["--duration", real]),
-        (vec!["record", "--rig", rig, "--out", log, "--duration", "1e300"], vec!["--duration", "2592000"]),
-        (vec!["map", "--rig", rig, "--log", log, "--voxel", "0"], vec!["--voxel", "[0.001, 10]"]),
-        (vec!["map", "--rig", rig, "--log", log, "--max-scan-gap", "inf"], vec!["--max-scan-gap", real]),
-        (vec!["map", "--rig", rig, "--log", log, "--min-frames", "0"], vec!["--min-frames"]),
-        (vec!["map", "--rig", rig, "--log", log, "--frames-every", "0"], vec!["--frames-every"]),
-        (vec!["run", "--rig", rig, "--duration", "inf"], vec!["--duration", real]),
-        (vec!["run", "--rig", rig, "--emulate", "--camera-fps", "0"], vec!["--camera-fps", "(0, 60]"]),
+        (
+            vec!["record", "--rig", rig, "--out", log, "--duration", "nan"],
+            vec!["--duration", real],
+        ),
+        (
+            vec!["record", "--rig", rig, "--out", log, "--duration", "1e300"],
+            vec!["--duration", "2592000"],
+        ),
+        (
+            vec!["map", "--rig", rig, "--log", log, "--voxel", "0"],
+            vec!["--voxel", "[0.001, 10]"],
+        ),
+        (
+            vec!["map", "--rig", rig, "--log", log, "--max-scan-gap", "inf"],
+            vec!["--max-scan-gap", real],
+        ),
+        (
+            vec!["map", "--rig", rig, "--log", log, "--min-frames", "0"],
+            vec!["--min-frames"],
+        ),
+        (
+            vec!["map", "--rig", rig, "--log", log, "--frames-every", "0"],
+            vec!["--frames-every"],
+        ),
+        (
+            vec!["run", "--rig", rig, "--duration", "inf"],
+            vec!["--duration", real],
+        ),
+        (
+            vec!["run", "--rig", rig, "--emulate", "--camera-fps", "0"],
+            vec!["--camera-fps", "(0, 60]"],
+        ),
         // lidar
-        (vec!["lidar", "info", "--port", link, "--baud", "0"], vec!["--baud", "1 to 4000000"]),
-        (vec!["lidar", "scan", "--port", link, "--count", "0"], vec!["--count", "1 to 100000"]),
-        (vec!["lidar", "emulate", "--link", link, "--junk-rate", "2"], vec!["--junk-rate", "[0, 1]"]),
-        (vec!["lidar", "emulate", "--link", link, "--drop-rate", "nan"], vec!["--drop-rate", "[0, 1]"]),
-        (vec!["lidar", "emulate", "--link", link, "--stall-every", "0"], vec!["--stall-every", real]),
-        (vec!["lidar", "emulate", "--link", link, "--stall-for", "inf"], vec!["--stall-for", real]),
-        (vec!["lidar", "emulate", "--link", link, "--down-for=-1"], vec!["--down-for", real]),
-        (vec!["lidar", "emulate", "--link", link, "--no-return-share", "1"], vec!["--no-return-share", "[0, 0.99]"]),
-        (vec!["lidar", "emulate", "--link", link, "--duration", "nan"], vec!["--duration", real]),
+        (
+            vec!["lidar", "info", "--port", link, "--baud", "0"],
+            vec!["--baud", "1 to 4000000"],
+        ),
+        (
+            vec!["lidar", "scan", "--port", link, "--count", "0"],
+            vec!["--count", "1 to 100000"],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--junk-rate", "2"],
+            vec!["--junk-rate", "[0, 1]"],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--drop-rate", "nan"],
+            vec!["--drop-rate", "[0, 1]"],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--stall-every", "0"],
+            vec!["--stall-every", real],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--stall-for", "inf"],
+            vec!["--stall-for", real],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--down-for=-1"],
+            vec!["--down-for", real],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--no-return-share", "1"],
+            vec!["--no-return-share", "[0, 0.99]"],
+        ),
+        (
+            vec!["lidar", "emulate", "--link", link, "--duration", "nan"],
+            vec!["--duration", real],
+        ),
         // kobuki
-        (vec!["kobuki", "odom", "--port", link, "--linear", "nan"], vec!["--linear", real]),
-        (vec!["kobuki", "odom", "--port", link, "--every", "0"], vec!["--every"]),
-        (vec!["kobuki", "odom", "--port", link, "--count", "0"], vec!["--count"]),
-        (vec!["kobuki", "odom", "--port", link, "--duration=-5"], vec!["--duration", real]),
-        (vec!["kobuki", "emulate", "--link", link, "--slip", "2"], vec!["--slip", "[0, 1]"]),
-        (vec!["kobuki", "emulate", "--link", link, "--wheel-noise", "nan"], vec!["--wheel-noise", "[0, 1]"]),
-        (vec!["kobuki", "emulate", "--link", link, "--hangup-every", "1e300"], vec!["--hangup-every", "86400"]),
-        (vec!["kobuki", "emulate", "--link", link, "--junk-rate=-0.1"], vec!["--junk-rate", "[0, 1]"]),
+        (
+            vec!["kobuki", "odom", "--port", link, "--linear", "nan"],
+            vec!["--linear", real],
+        ),
+        (
+            vec!["kobuki", "odom", "--port", link, "--every", "0"],
+            vec!["--every"],
+        ),
+        (
+            vec!["kobuki", "odom", "--port", link, "--count", "0"],
+            vec!["--count"],
+        ),
+        (
+            vec!["kobuki", "odom", "--port", link, "--duration=-5"],
+            vec!["--duration", real],
+        ),
+        (
+            vec!["kobuki", "emulate", "--link", link, "--slip", "2"],
+            vec!["--slip", "[0, 1]"],
+        ),
+        (
+            vec!["kobuki", "emulate", "--link", link, "--wheel-noise", "nan"],
+            vec!["--wheel-noise", "[0, 1]"],
+        ),
+        (
+            vec![
+                "kobuki",
+                "emulate",
+                "--link",
+                link,
+                "--hangup-every",
+                "1e300",
+            ],
+            vec!["--hangup-every", "86400"],
+        ),
+        (
+            vec!["kobuki", "emulate", "--link", link, "--junk-rate=-0.1"],
+            vec!["--junk-rate", "[0, 1]"],
+        ),
         // contour
-        (vec!["contour", "detect", "--image", none, "--threshold", "2"], vec!["--threshold", "[0, 1]"]),
-        (vec!["contour", "eval", "--data", out, "--limit", "0"], vec!["--limit"]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--canny-low", "nan"], vec!["--canny-low", real]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--close-radius", "200"], vec!["--close-radius", "0 to 50"]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--min-saturation", "1.5"], vec!["--min-saturation", "[0, 1]"]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--background-distance=-1"], vec!["--background-distance", "[0, 442]"]),
-        (vec!["contour", "label", "--image", none, "--out", out, "--min-area", "inf"], vec!["--min-area", real]),
+        (
+            vec!["contour", "detect", "--image", none, "--threshold", "2"],
+            vec!["--threshold", "[0, 1]"],
+        ),
+        (
+            vec!["contour", "eval", "--data", out, "--limit", "0"],
+            vec!["--limit"],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--canny-low",
+                "nan",
+            ],
+            vec!["--canny-low", real],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--close-radius",
+                "200",
+            ],
+            vec!["--close-radius", "0 to 50"],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--min-saturation",
+                "1.5",
+            ],
+            vec!["--min-saturation", "[0, 1]"],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--background-distance=-1",
+            ],
+            vec!["--background-distance", "[0, 442]"],
+        ),
+        (
+            vec![
+                "contour",
+                "label",
+                "--image",
+                none,
+                "--out",
+                out,
+                "--min-area",
+                "inf",
+            ],
+            vec!["--min-area", real],
+        ),
         // seeds are any u64: anything else is refused by clap's own parser.
         (vec!["compare", "--seed", "nan"], vec!["--seed"]),
     ];
@@ -176,26 +461,106 @@ fn every_number_of_a_rig_is_checked_and_named_with_its_line() {
         ("cy = 239.5", "cy = inf", "cy", "finite"),
         ("fx = 500.0", "fx = nan", "fx", "positive"),
         ("fy = 500.0", "fy = -inf", "fy", "positive"),
-        ("distortion = [-0.06,", "distortion = [nan,", "distortion", "element 1 is NaN"),
-        ("translation_m = [0.12, 0.0, 0.12]", "translation_m = [0.12, nan, 0.12]", "translation_m", "element 2 is NaN"),
-        ("quaternion_xyzw = [-0.5, 0.5, -0.5, 0.5]", "quaternion_xyzw = [-0.5, inf, -0.5, 0.5]", "quaternion_xyzw", "element 2 is inf"),
-        ("quaternion_xyzw = [-0.5, 0.5, -0.5, 0.5]", "quaternion_xyzw = [0.0, 0.0, 0.0, 0.0]", "base_from_camera", "quaternion"),
-        ("heading = \"gyro\"", "heading = \"gyro\"\nlatency_s = nan", "latency_s", "finite"),
-        ("heading = \"gyro\"", "heading = \"gyro\"\nlatency_s = 1e300", "latency_s", "at most 60"),
-        ("heading = \"gyro\"", "heading = \"gyro\"\nmax_linear_m_s = nan", "max_linear_m_s", "positive"),
-        ("heading = \"gyro\"", "heading = \"gyro\"\nmax_angular_rad_s = inf", "max_angular_rad_s", "positive"),
-        ("heading = \"gyro\"", "heading = \"gyro\"\nmax_linear_m_s = 0", "max_linear_m_s", "positive"),
-        ("wheel_base_m = 0.230", "wheel_base_m = nan", "wheel_base_m", "positive"),
-        ("ticks_per_metre = 11724.41658", "ticks_per_metre = inf", "ticks_per_metre", "positive"),
+        (
+            "distortion = [-0.06,",
+            "distortion = [nan,",
+            "distortion",
+            "element 1 is NaN",
+        ),
+        (
+            "translation_m = [0.12, 0.0, 0.12]",
+            "translation_m = [0.12, nan, 0.12]",
+            "translation_m",
+            "element 2 is NaN",
+        ),
+        (
+            "quaternion_xyzw = [-0.5, 0.5, -0.5, 0.5]",
+            "quaternion_xyzw = [-0.5, inf, -0.5, 0.5]",
+            "quaternion_xyzw",
+            "element 2 is inf",
+        ),
+        (
+            "quaternion_xyzw = [-0.5, 0.5, -0.5, 0.5]",
+            "quaternion_xyzw = [0.0, 0.0, 0.0, 0.0]",
+            "base_from_camera",
+            "quaternion",
+        ),
+        (
+            "heading = \"gyro\"",
+            "heading = \"gyro\"\nlatency_s = nan",
+            "latency_s",
+            "finite",
+        ),
+        (
+            "heading = \"gyro\"",
+            "heading = \"gyro\"\nlatency_s = 1e300",
+            "latency_s",
+            "at most 60",
+        ),
+        (
+            "heading = \"gyro\"",
+            "heading = \"gyro\"\nmax_linear_m_s = nan",
+            "max_linear_m_s",
+            "positive",
+        ),
+        (
+            "heading = \"gyro\"",
+            "heading = \"gyro\"\nmax_angular_rad_s = inf",
+            "max_angular_rad_s",
+            "positive",
+        ),
+        (
+            "heading = \"gyro\"",
+            "heading = \"gyro\"\nmax_linear_m_s = 0",
+            "max_linear_m_s",
+            "positive",
+        ),
+        (
+            "wheel_base_m = 0.230",
+            "wheel_base_m = nan",
+            "wheel_base_m",
+            "positive",
+        ),
+        (
+            "ticks_per_metre = 11724.41658",
+            "ticks_per_metre = inf",
+            "ticks_per_metre",
+            "positive",
+        ),
         ("height_m = 0.12", "height_m = inf", "height_m", "positive"),
         ("baud = 115200", "baud = 0", "baud", "1 to 4000000"),
         ("height = 480", "height = 480\nfps = nan", "fps", "positive"),
-        ("height = 480", "height = 480\nfps = 1e6", "fps", "at most 1000"),
-        ("height = 480", "height = 480\nlatency_s = -1", "latency_s", "at least 0"),
+        (
+            "height = 480",
+            "height = 480\nfps = 1e6",
+            "fps",
+            "at most 1000",
+        ),
+        (
+            "height = 480",
+            "height = 480\nlatency_s = -1",
+            "latency_s",
+            "at least 0",
+        ),
         ("width = 640", "width = 100000", "width", "1 to 16384"),
-        ("width = 640\nheight = 480", "width = 10000\nheight = 10000", "width", "50 megapixels"),
-        ("fold_height_m = 0.80", "fold_height_m = nan", "fold_height_m", "positive"),
-        ("opening_angle_deg = 100.0", "opening_angle_deg = inf", "opening_angle_deg", "30-170"),
+        (
+            "width = 640\nheight = 480",
+            "width = 10000\nheight = 10000",
+            "width",
+            "50 megapixels",
+        ),
+        (
+            "fold_height_m = 0.80",
+            "fold_height_m = nan",
+            "fold_height_m",
+            "positive",
+        ),
+        (
+            "opening_angle_deg = 100.0",
+            "opening_angle_deg = inf",
+            "opening_angle_deg",
+            "30-170",
+        ),
     ];
     let mut failures = Vec::new();
     for (i, (from, to, key, words)) in cases.iter().enumerate() {
@@ -237,11 +602,16 @@ fn every_number_of_a_rig_is_checked_and_named_with_its_line() {
     // The emulators refuse such faults themselves too, before their thread starts.
     let mut config = lidarcam::devices::kobuki_emulator::KobukiEmulatorConfig::new(dir.join("k"));
     config.faults.hangup_every_s = Some(f64::NAN);
-    let err = lidarcam::devices::kobuki_emulator::spawn(config).err().unwrap();
+    let err = lidarcam::devices::kobuki_emulator::spawn(config)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("hang-up period"), "{err}");
-    let mut config = lidarcam::devices::EmulatorConfig::new(dir.join("l"), lidarcam::lidar2d::LidarModel::A1);
+    let mut config =
+        lidarcam::devices::EmulatorConfig::new(dir.join("l"), lidarcam::lidar2d::LidarModel::A1);
     config.faults.drop_rate = 1.5;
-    let err = lidarcam::devices::rplidar_emulator::spawn(config).err().unwrap();
+    let err = lidarcam::devices::rplidar_emulator::spawn(config)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("drop rate"), "{err}");
     // The new [base] limits load, and a rig without them takes a Kobuki's.
     let src = base.replacen(
@@ -251,7 +621,10 @@ fn every_number_of_a_rig_is_checked_and_named_with_its_line() {
     );
     let rig = lidarcam::rig::Rig::from_toml_str(&src, Path::new("x")).unwrap();
     let limits = lidarcam::kobuki::VelocityLimits::from_base(rig.base.as_ref().unwrap());
-    assert_eq!((limits.max_linear_m_s, limits.max_angular_rad_s), (0.5, 1.5));
+    assert_eq!(
+        (limits.max_linear_m_s, limits.max_angular_rad_s),
+        (0.5, 1.5)
+    );
     let rig = lidarcam::rig::default_rig();
     let limits = lidarcam::kobuki::VelocityLimits::from_base(rig.base.as_ref().unwrap());
     assert_eq!(

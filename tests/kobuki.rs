@@ -365,10 +365,7 @@ fn the_cli_reads_the_emulated_base() {
 fn mean_speed_over_last(poses: &[serde_json::Value], seconds: f64) -> f64 {
     let t = |p: &serde_json::Value| p["firmware_time_s"].as_f64().unwrap();
     let last = poses.last().unwrap();
-    let first = poses
-        .iter()
-        .find(|p| t(p) >= t(last) - seconds)
-        .unwrap();
+    let first = poses.iter().find(|p| t(p) >= t(last) - seconds).unwrap();
     let d = |p: &serde_json::Value| p["distance_m"].as_f64().unwrap();
     (d(last) - d(first)) / (t(last) - t(first))
 }
@@ -379,19 +376,37 @@ fn the_cli_clamps_a_fast_command_to_the_base_limit_and_refuses_absurd_ones() {
     let emu = emulator("kobuki-clamp-cli", |_| {});
     let link = emu.link().to_str().unwrap().to_string();
     // 1e300 and inf are not speeds: refused before the base is opened.
-    for (option, value) in [("--linear", "1e300"), ("--angular", "inf"), ("--linear", "nan")] {
+    for (option, value) in [
+        ("--linear", "1e300"),
+        ("--angular", "inf"),
+        ("--linear", "nan"),
+    ] {
         let (ok, _, stderr) = lidarcam(&["kobuki", "odom", "--port", &link, option, value]);
         assert!(!ok);
-        assert!(stderr.contains(option) && stderr.contains(value), "{stderr}");
+        assert!(
+            stderr.contains(option) && stderr.contains(value),
+            "{stderr}"
+        );
         assert!(!stderr.contains("panicked at"), "{stderr}");
     }
     assert_eq!(emu.stats().base_control, 0, "nothing was sent");
     // 2 m/s: driven at the Kobuki's 0.7, with a warning and `clamped` in the JSON.
     let (ok, stdout, stderr) = lidarcam(&[
-        "kobuki", "odom", "--port", &link, "--json", "--duration", "2.5", "--linear", "2",
+        "kobuki",
+        "odom",
+        "--port",
+        &link,
+        "--json",
+        "--duration",
+        "2.5",
+        "--linear",
+        "2",
     ]);
     assert!(ok, "{stderr}");
-    assert!(stderr.contains("warning") && stderr.contains("0.7"), "{stderr}");
+    assert!(
+        stderr.contains("warning") && stderr.contains("0.7"),
+        "{stderr}"
+    );
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(v["clamped"], true);
     assert!((v["linear_m_s"].as_f64().unwrap() - 0.7).abs() < 1e-9);
@@ -427,9 +442,10 @@ fn the_driver_and_the_emulator_hold_every_command_to_the_limits() {
     let raw = base_control(3.0, 0.0, 0.230);
     let start = base.odometry().firmware_time_s;
     let mut poses = Vec::new();
-    while poses.last().is_none_or(|p: &lidarcam::kobuki::OdomEstimate| {
-        p.firmware_time_s - start < 2.5
-    }) {
+    while poses
+        .last()
+        .is_none_or(|p: &lidarcam::kobuki::OdomEstimate| p.firmware_time_s - start < 2.5)
+    {
         base.command(raw).unwrap();
         for _ in 0..5 {
             poses.push(base.next_odometry().unwrap().odom);

@@ -15,9 +15,7 @@ use lidarcam::lidar2d::LidarModel;
 use lidarcam::rig::Rig;
 use lidarcam::rplidar::decode_capture;
 
-use crate::cli::values::{
-    MAX_RUN_SECONDS, count_in, number_in, positive_up_to, probability,
-};
+use crate::cli::values::{MAX_RUN_SECONDS, count_in, number_in, positive_up_to, probability};
 use crate::{parse_model, print_json};
 
 /// Fastest serial line a USB adapter offers (the RPLiDAR S-series runs at 1 Mbaud).

@@ -55,7 +55,10 @@ impl RealRange {
 }
 
 /// A real number in `[low, high]`.
-pub fn number_in(low: f64, high: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+pub fn number_in(
+    low: f64,
+    high: f64,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
     let range = RealRange {
         low: Bound::Closed(low),
         high,
@@ -64,7 +67,9 @@ pub fn number_in(low: f64, high: f64) -> impl Fn(&str) -> Result<f64, String> + 
 }
 
 /// A real number in `(0, high]`: durations, sizes, rates.
-pub fn positive_up_to(high: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+pub fn positive_up_to(
+    high: f64,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
     let range = RealRange {
         low: Bound::Open(0.0),
         high,
@@ -78,7 +83,10 @@ pub fn probability(s: &str) -> Result<f64, String> {
 }
 
 /// A real number in `[low, high]`, for options the library takes as `f32`.
-pub fn number_in_f32(low: f32, high: f32) -> impl Fn(&str) -> Result<f32, String> + Clone + Send + Sync + 'static {
+pub fn number_in_f32(
+    low: f32,
+    high: f32,
+) -> impl Fn(&str) -> Result<f32, String> + Clone + Send + Sync + 'static {
     let range = RealRange {
         low: Bound::Closed(low as f64),
         high: high as f64,
@@ -103,7 +111,9 @@ where
         if v >= low && v <= high {
             Ok(v)
         } else {
-            Err(format!("must be a whole number from {low} to {high}, got {s}"))
+            Err(format!(
+                "must be a whole number from {low} to {high}, got {s}"
+            ))
         }
     }
 }

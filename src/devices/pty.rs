@@ -50,7 +50,9 @@ impl Faults {
     pub fn problem(&self) -> Option<String> {
         for (name, p) in [("junk rate", self.junk_rate), ("drop rate", self.drop_rate)] {
             if !(0.0..=1.0).contains(&p) {
-                return Some(format!("the {name} must be a probability in [0, 1], got {p}"));
+                return Some(format!(
+                    "the {name} must be a probability in [0, 1], got {p}"
+                ));
             }
         }
         for (name, period) in [

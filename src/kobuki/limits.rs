@@ -94,7 +94,10 @@ mod tests {
     fn requests_within_the_limits_pass_and_others_keep_their_arc() {
         let l = VelocityLimits::default();
         let c = l.clamp(0.3, -1.0);
-        assert_eq!((c.linear_m_s, c.angular_rad_s, c.clamped), (0.3, -1.0, false));
+        assert_eq!(
+            (c.linear_m_s, c.angular_rad_s, c.clamped),
+            (0.3, -1.0, false)
+        );
         let c = l.clamp(2.0, 0.0);
         assert!(c.clamped && (c.linear_m_s - 0.7).abs() < 1e-12 && c.angular_rad_s == 0.0);
         let c = l.clamp(-1.4, 1.0);
@@ -104,7 +107,11 @@ mod tests {
         let c = l.clamp(0.1, 10.0);
         assert!((c.angular_rad_s - std::f64::consts::PI).abs() < 1e-12);
         assert!((c.linear_m_s / c.angular_rad_s - 0.01).abs() < 1e-12);
-        for (v, w) in [(f64::NAN, 0.0), (0.1, f64::INFINITY), (1e300, f64::NEG_INFINITY)] {
+        for (v, w) in [
+            (f64::NAN, 0.0),
+            (0.1, f64::INFINITY),
+            (1e300, f64::NEG_INFINITY),
+        ] {
             let c = l.clamp(v, w);
             assert_eq!((c.linear_m_s, c.angular_rad_s, c.clamped), (0.0, 0.0, true));
         }
