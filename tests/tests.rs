@@ -15,6 +15,7 @@ mod hostile_time;
 mod hostile_memory;
 mod hostile_outputs;
 mod hostile_logs;
+mod hostile_numbers;
 mod images;
 mod kobuki;
 mod live;
