@@ -404,7 +404,7 @@ fn the_pcd_bomb_is_a_real_one_and_clouds_and_devices_are_bounded() {
     assert!(small.points.iter().all(|p| p.x == 0.0 && p.z == 0.0));
 
     let bomb = f.dir.join("bomb.pcd");
-    std::fs::write(&bomb, pcd_lzf_bomb((u64::from(u32::MAX) / 16) as u64)).unwrap();
+    std::fs::write(&bomb, pcd_lzf_bomb(u64::from(u32::MAX) / 16)).unwrap();
     let size = std::fs::metadata(&bomb).unwrap().len();
     assert!((48_000_000..50_000_000).contains(&size), "{size} bytes");
     let zero_pcd = f.dir.join("zero.pcd");

@@ -767,7 +767,7 @@ impl<R: Read + Seek> McapReader<R> {
             }
             let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
             let entries = u32::from_le_bytes(head[11..15].try_into().expect("4 bytes")) as u64;
-            if head[0] != op::MESSAGE_INDEX || len != 6 + entries || entries % 16 != 0 {
+            if head[0] != op::MESSAGE_INDEX || len != 6 + entries || !entries.is_multiple_of(16) {
                 return None;
             }
             total += entries / 16;
@@ -1219,7 +1219,7 @@ fn parse_chunk_index(body: &[u8]) -> Option<IndexedChunk> {
     let length = u64_at(24)?;
     let map_len = u32::from_le_bytes(body.get(32..36)?.try_into().ok()?) as usize;
     let map = body.get(36..36usize.checked_add(map_len)?)?;
-    if map_len % 10 != 0 {
+    if !map_len.is_multiple_of(10) {
         return None;
     }
     let message_index_offsets = map

@@ -1948,6 +1948,41 @@ ros_message!(
     PATH_ROS1
 );
 
+/// Whether `data` parses as the ROS 2 type `type_name` in `encoding` (`ros1`, or `cdr`):
+/// `None` for a type (or encoding) this crate has no decoder for. Used to drop messages a
+/// container without checksums (a ROS 1 bag) hands out damaged.
+pub fn check_message(type_name: &str, encoding: &str, data: &[u8]) -> Option<Result<(), MsgError>> {
+    fn check<M: RosMessage>(encoding: &str, data: &[u8]) -> Option<Result<(), MsgError>> {
+        match encoding {
+            "ros1" => Some(M::from_ros1(data).map(|_| ())),
+            "cdr" => Some(M::from_cdr(data).map(|_| ())),
+            _ => None,
+        }
+    }
+    macro_rules! by_type {
+        ($($ty:ty),*) => {
+            $(if type_name == <$ty>::ROS2_TYPE {
+                return check::<$ty>(encoding, data);
+            })*
+        };
+    }
+    by_type!(
+        LaserScanMsg,
+        ImageMsg,
+        CompressedImageMsg,
+        CameraInfoMsg,
+        TransformStampedMsg,
+        TfMessage,
+        OdometryMsg,
+        PointCloud2Msg,
+        MarkerMsg,
+        MarkerArrayMsg,
+        PoseStampedMsg,
+        PathMsg
+    );
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2776,39 +2811,4 @@ mod tests {
         "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
         "uint32", "int64", "uint64", "string",
     ];
-}
-
-/// Whether `data` parses as the ROS 2 type `type_name` in `encoding` (`ros1`, or `cdr`):
-/// `None` for a type (or encoding) this crate has no decoder for. Used to drop messages a
-/// container without checksums (a ROS 1 bag) hands out damaged.
-pub fn check_message(type_name: &str, encoding: &str, data: &[u8]) -> Option<Result<(), MsgError>> {
-    fn check<M: RosMessage>(encoding: &str, data: &[u8]) -> Option<Result<(), MsgError>> {
-        match encoding {
-            "ros1" => Some(M::from_ros1(data).map(|_| ())),
-            "cdr" => Some(M::from_cdr(data).map(|_| ())),
-            _ => None,
-        }
-    }
-    macro_rules! by_type {
-        ($($ty:ty),*) => {
-            $(if type_name == <$ty>::ROS2_TYPE {
-                return check::<$ty>(encoding, data);
-            })*
-        };
-    }
-    by_type!(
-        LaserScanMsg,
-        ImageMsg,
-        CompressedImageMsg,
-        CameraInfoMsg,
-        TransformStampedMsg,
-        TfMessage,
-        OdometryMsg,
-        PointCloud2Msg,
-        MarkerMsg,
-        MarkerArrayMsg,
-        PoseStampedMsg,
-        PathMsg
-    );
-    None
 }

@@ -15,7 +15,7 @@ use crate::log::rosbag2::{self, Db3Reader, Rosbag2Reader};
 
 /// A log being read, message by message, in file order.
 pub enum LogReader {
-    Mcap(McapReader),
+    Mcap(Box<McapReader>),
     Bag {
         path: PathBuf,
         reader: Box<BagReader<BufReader<File>>>,
@@ -80,7 +80,7 @@ impl LogReader {
             }
         }
         if got >= 8 && start[..8] == *mcap::MAGIC {
-            return Ok(LogReader::Mcap(McapReader::open(path)?));
+            return Ok(LogReader::Mcap(Box::new(McapReader::open(path)?)));
         }
         if got >= 16 && start == *rosbag2::SQLITE_MAGIC {
             return Ok(LogReader::Sqlite(Box::new(Db3Reader::open(path)?)));

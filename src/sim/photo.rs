@@ -288,7 +288,7 @@ mod tests {
         let edge = Vector2::new(200.0, 100.0);
         let hand = Hand::gripping(&mut rng, edge, Vector2::new(0.0, 1.0), 10.0, 40.0);
         let mut covered = std::collections::HashSet::new();
-        paint_hands(&[hand.clone()], 400, 300, |u, v, _, cov| {
+        paint_hands(std::slice::from_ref(&hand), 400, 300, |u, v, _, cov| {
             if cov > 0.5 {
                 covered.insert((u, v));
             }
