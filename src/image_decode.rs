@@ -202,6 +202,15 @@ fn decode_codec(codec: Codec, data: &[u8]) -> Result<DynamicImage, ImageDecodeEr
 
 /// Reads and decodes an image file (JPEG or PNG, whatever its extension says).
 pub fn read_image_file(path: &Path) -> Result<DynamicImage, ImageFileError> {
+    read_and_decode(path, decode_codec)
+}
+
+/// Reads an image file within [`MAX_IMAGE_FILE_BYTES`] and decodes it with `decode`, told by
+/// its bytes; errors name the file.
+fn read_and_decode<T>(
+    path: &Path,
+    decode: fn(Codec, &[u8]) -> Result<T, ImageDecodeError>,
+) -> Result<T, ImageFileError> {
     let data = crate::input::read_bounded(path, MAX_IMAGE_FILE_BYTES).map_err(|error| {
         ImageFileError::Read {
             path: path.to_path_buf(),
@@ -209,7 +218,7 @@ pub fn read_image_file(path: &Path) -> Result<DynamicImage, ImageFileError> {
         }
     })?;
     codec_of(&data, "the file")
-        .and_then(|c| decode_codec(c, &data))
+        .and_then(|c| decode(c, &data))
         .map_err(|error| ImageFileError::Decode {
             path: path.to_path_buf(),
             error,
@@ -229,18 +238,7 @@ pub fn decode_bytes_grey(data: &[u8]) -> Result<GrayImage, ImageDecodeError> {
 
 /// Reads and decodes an image file to grey, as [`decode_bytes_grey`].
 pub fn read_grey_image_file(path: &Path) -> Result<GrayImage, ImageFileError> {
-    let data = crate::input::read_bounded(path, MAX_IMAGE_FILE_BYTES).map_err(|error| {
-        ImageFileError::Read {
-            path: path.to_path_buf(),
-            error,
-        }
-    })?;
-    codec_of(&data, "the file")
-        .and_then(|c| decode_codec_grey(c, &data))
-        .map_err(|error| ImageFileError::Decode {
-            path: path.to_path_buf(),
-            error,
-        })
+    read_and_decode(path, decode_codec_grey)
 }
 
 fn decode_codec_grey(codec: Codec, data: &[u8]) -> Result<GrayImage, ImageDecodeError> {

@@ -422,21 +422,7 @@ impl Poly {
     }
 
     pub fn contains(&self, p: &Vector2<f64>) -> bool {
-        let n = self.pts.len();
-        let mut sign = 0.0;
-        for k in 0..n {
-            let a = self.pts[k];
-            let b = self.pts[(k + 1) % n];
-            let c = (b - a).perp(&(p - a));
-            if c != 0.0 {
-                if sign == 0.0 {
-                    sign = c.signum();
-                } else if c.signum() != sign {
-                    return false;
-                }
-            }
-        }
-        true
+        crate::sim::photo::inside_convex(&self.pts, p)
     }
 
     /// Distance from `p` to the polygon (0 inside).

@@ -153,7 +153,8 @@ impl Hand {
                     u + (sx as f64 + 0.5) / 4.0 - 0.5,
                     v + (sy as f64 + 0.5) / 4.0 - 0.5,
                 );
-                if let Some((_, tone)) = self.parts.iter().rev().find(|(q, _)| inside(q, &p)) {
+                if let Some((_, tone)) = self.parts.iter().rev().find(|(q, _)| inside_convex(q, &p))
+                {
                     for c in 0..3 {
                         acc[c] += tone[c];
                     }
@@ -167,15 +168,17 @@ impl Hand {
     /// Whether the hand covers any part of pixel (u, v) or lies within `margin_px` of it.
     pub fn near(&self, p: &Vector2<f64>, margin_px: f64) -> bool {
         self.parts.iter().any(|(q, _)| {
-            inside(q, p) || (0..4).any(|k| seg_dist(p, &q[k], &q[(k + 1) % 4]) <= margin_px)
+            inside_convex(q, p) || (0..4).any(|k| seg_dist(p, &q[k], &q[(k + 1) % 4]) <= margin_px)
         })
     }
 }
 
-fn inside(q: &[Vector2<f64>; 4], p: &Vector2<f64>) -> bool {
+/// Whether `p` lies inside (or on) the convex polygon `pts`, of either winding.
+pub(crate) fn inside_convex(pts: &[Vector2<f64>], p: &Vector2<f64>) -> bool {
+    let n = pts.len();
     let mut sign = 0.0;
-    for k in 0..4 {
-        let (a, b) = (q[k], q[(k + 1) % 4]);
+    for k in 0..n {
+        let (a, b) = (pts[k], pts[(k + 1) % n]);
         let c = (b - a).perp(&(p - a));
         if c != 0.0 {
             if sign == 0.0 {
