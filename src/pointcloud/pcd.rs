@@ -1472,12 +1472,24 @@ DATA binary
 
     #[test]
     fn absurd_point_count_fails_without_allocating() {
-        let h = XYZ_BINARY
+        // Past the point budget: refused from the header alone.
+        let huge = XYZ_BINARY
             .replace("WIDTH 3", "WIDTH 4000000000")
             .replace("POINTS 3", "POINTS 4000000000");
+        match err(&with_data(&huge, &[0u8; 36])) {
+            CloudError::HeaderTooLarge {
+                claimed: 4_000_000_000,
+                ..
+            } => {}
+            other => panic!("{other:?}"),
+        }
+        // Within the budget but more than the file holds: refused before allocating.
+        let h = XYZ_BINARY
+            .replace("WIDTH 3", "WIDTH 15000000")
+            .replace("POINTS 3", "POINTS 15000000");
         match err(&with_data(&h, &[0u8; 36])) {
             CloudError::Truncated {
-                expected_bytes: 48_000_000_000,
+                expected_bytes: 180_000_000,
                 available_bytes: 36,
                 ..
             } => {}
@@ -1488,7 +1500,7 @@ DATA binary
         match err(&with_data(&h, b"1 2 3\n")) {
             CloudError::TooFewRecords {
                 line: 9,
-                expected: 4_000_000_000,
+                expected: 15_000_000,
                 found: 1,
                 ..
             } => {}
@@ -1696,9 +1708,16 @@ DATA binary
         );
         // A header uncompressed size that disagrees with POINTS.
         match err(&compressed_file(h, &[0], 4_000_000_000)) {
+            CloudError::HeaderTooLarge {
+                claimed: 4_000_000_000,
+                ..
+            } => {}
+            other => panic!("{other:?}"),
+        }
+        match err(&compressed_file(h, &[0], 200_000_000)) {
             CloudError::UncompressedSize {
                 expected: 24,
-                found: 4_000_000_000,
+                found: 200_000_000,
                 points: 2,
                 point_bytes: 12,
                 ..
