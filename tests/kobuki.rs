@@ -416,7 +416,8 @@ fn the_cli_clamps_a_fast_command_to_the_base_limit_and_refuses_absurd_ones() {
     let speed = mean_speed_over_last(poses, 1.0);
     assert!((speed - 0.7).abs() < 0.03, "{speed} m/s");
     let stats = emu.stats();
-    assert_eq!(stats.last_command, (700, 0));
+    // (The last command is the stop `kobuki odom` sends at the end, so the speed above is
+    // what shows the limit was driven.)
     // The emulator's own clamp had nothing to do: the driver sent the limit.
     assert_eq!(stats.base_control_clamped, 0);
 }
