@@ -117,10 +117,8 @@ pub fn read_bounded(path: &Path, limit: u64) -> io::Result<Vec<u8>> {
     let file = open_for_reading(path, STREAM_WAIT)?;
     let meta = file.metadata()?;
     if meta.is_dir() {
-        return Err(io::Error::new(
-            io::ErrorKind::IsADirectory,
-            "it is a folder, not a file",
-        ));
+        // The system's own wording ("Is a directory"), as a plain open of a folder gives it.
+        return Err(io::Error::from_raw_os_error(libc::EISDIR));
     }
     if meta.is_file() && meta.len() > limit {
         return Err(io::Error::new(

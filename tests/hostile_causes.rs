@@ -42,12 +42,15 @@ fn errors_say_each_cause_once() {
     let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("causes-once");
     let d = s(&dir);
+    // The map's output folder apart from its inputs (an output over an input is refused first).
+    let out_dir = dir.join("map-out");
+    let o = s(&out_dir);
     let eisdir = std::io::Error::from_raw_os_error(libc::EISDIR).to_string();
     let enoent = std::io::Error::from_raw_os_error(libc::ENOENT).to_string();
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         // A rig that is a directory.
-        (vec!["map", "--rig", d, "--log", d, "--out", d], &eisdir),
+        (vec!["map", "--rig", d, "--log", d, "--out", o], &eisdir),
         (
             vec!["calibrate", "vboard", "--rig", d, "--data", d],
             &eisdir,
