@@ -53,3 +53,28 @@ pub fn cpu_exclusive() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// The entry of a `calibrate vboard --json` report's `skipped` array for `pose`, checked to
+/// name the pose's image (ending in `image_suffix`) and a reason holding `reason_word`.
+pub fn assert_pose_skipped<'a>(
+    report: &'a serde_json::Value,
+    pose: u64,
+    image_suffix: &str,
+    reason_word: &str,
+) -> &'a serde_json::Value {
+    let entry = report["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["pose"] == pose)
+        .unwrap_or_else(|| panic!("pose {pose} not skipped: {report}"));
+    assert!(
+        entry["image"].as_str().unwrap().ends_with(image_suffix),
+        "{entry}"
+    );
+    assert!(
+        entry["reason"].as_str().unwrap().contains(reason_word),
+        "{entry}"
+    );
+    entry
+}

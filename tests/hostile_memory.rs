@@ -257,22 +257,7 @@ fn a_png_bomb_in_a_vboard_session_costs_one_pose_and_no_memory() {
         .next()
         .unwrap()
         .unwrap();
-    let skipped = v["skipped"].as_array().unwrap();
-    let bomb = skipped
-        .iter()
-        .find(|s| s["pose"] == 3)
-        .unwrap_or_else(|| panic!("pose 3 not skipped: {v}"));
-    assert!(
-        bomb["image"]
-            .as_str()
-            .unwrap()
-            .ends_with("pose_003/camera.png"),
-        "{bomb}"
-    );
-    assert!(
-        bomb["reason"].as_str().unwrap().contains("decoding limit"),
-        "{bomb}"
-    );
+    crate::common::assert_pose_skipped(&v, 3, "pose_003/camera.png", "decoding limit");
     assert_eq!(v["lidars"].as_array().unwrap().len(), 2, "{v}");
 }
 

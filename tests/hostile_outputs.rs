@@ -396,22 +396,8 @@ fn one_unreadable_or_wrong_size_view_costs_that_view() {
     let (ok, out, err) = calibrate();
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    crate::common::assert_pose_skipped(&v, 1, "pose_001/camera.png", "corrupt PNG");
     let skipped = v["skipped"].as_array().unwrap();
-    let bad = skipped
-        .iter()
-        .find(|s| s["pose"] == 1)
-        .unwrap_or_else(|| panic!("{v}"));
-    assert!(
-        bad["image"]
-            .as_str()
-            .unwrap()
-            .ends_with("pose_001/camera.png"),
-        "{bad}"
-    );
-    assert!(
-        bad["reason"].as_str().unwrap().contains("corrupt PNG"),
-        "{bad}"
-    );
     assert!(!skipped.iter().any(|s| s["pose"] == 2), "{v}");
     assert_eq!(v["lidars"].as_array().unwrap().len(), 2, "{v}");
 }
