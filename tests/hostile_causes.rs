@@ -197,7 +197,8 @@ fn a_log_through_stdin_or_a_fifo_is_read_as_a_stream() {
     assert!(v["frames"].as_u64().unwrap() >= 1, "{v}");
 
     // Junk on stdin is refused from its first bytes, with the format's cause.
-    let junk = out.join("junk.bin");
+    // (Kept out of the output folder: stdin naming a file there is refused as an overlap.)
+    let junk = tempdir("causes-junk").join("junk.bin");
     std::fs::write(&junk, vec![0x5au8; 4096]).unwrap();
     let (ok, _, err) = map_from_stdin(
         rig,

@@ -18,14 +18,15 @@ use crate::end_to_end::tempdir;
 mod damage;
 use damage::Msg;
 
-/// A `sim drive` log of several chunks (written once per test run).
+/// A `sim drive` log of several chunks (written once per test run): chunks close at 1 MiB,
+/// so its 16 camera frames of about 440 kB make six.
 fn drive_log() -> &'static (PathBuf, Vec<u8>) {
     static LOG: OnceLock<(PathBuf, Vec<u8>)> = OnceLock::new();
     LOG.get_or_init(|| {
         let dir = tempdir("hostile-drive");
         let path = dir.join("drive.mcap");
         let mut cfg = DriveConfig::new(3.0, 4);
-        cfg.camera_fps = 3.0;
+        cfg.camera_fps = 5.0;
         simulate_drive(&default_rig(), &cfg, &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         (path, bytes)
@@ -211,10 +212,14 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
         "{:?}",
         r.damage()
     );
-    assert!(
-        got.len() as u64 > unknown,
-        "most channels are found in later chunks"
-    );
+    // Our writer (the `mcap` crate) defines each channel once, in the first chunk that uses
+    // it: with chunk 0 and the summary both gone, every channel first used there is lost.
+    // Each such loss is its own entry, naming the channel, with a count.
+    assert!(unknown > 0, "{:?}", r.damage());
+    for d in r.damage().iter().filter(|d| d.kind == "unknown_channel") {
+        assert!(d.message.contains("channel"), "{d:?}");
+        assert!(d.messages_lost.unwrap() > 0, "{d:?}");
+    }
 }
 
 #[test]

@@ -115,9 +115,17 @@ fn no_command_writes_over_its_input() {
     );
     run(
         "rig draft --out the log",
-        ["rig", "draft", s(&log), "--out", s(&log), "--force"]
-            .map(String::from)
-            .to_vec(),
+        [
+            "rig",
+            "draft",
+            "--log",
+            s(&log),
+            "--out",
+            s(&log),
+            "--force",
+        ]
+        .map(String::from)
+        .to_vec(),
         &log,
     );
     run(

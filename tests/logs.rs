@@ -715,9 +715,18 @@ fn chunks_that_lie_about_their_size_or_nest_are_damage_not_crashes() {
         std::fs::write(&path, &spliced).unwrap();
         let (back, reader) = read_scans(&path);
         assert_eq!(back.len(), original.len(), "every good chunk still read");
-        assert_eq!(reader.damage().len(), damaged, "{:?}", reader.damage());
+        // Splicing bytes in moves the summary section away from where the footer says it
+        // starts, so its CRC no longer holds: the reader rightly says so, as its own kind
+        // of damage that costs no message (the chunks hold every schema and channel).
+        let damage = reader.damage().to_vec();
+        let (summary, chunks): (Vec<_>, Vec<_>) = damage.iter().partition(|d| d.kind == "summary");
+        assert_eq!(chunks.len(), damaged, "{:?}", reader.damage());
+        assert!(
+            summary.iter().all(|d| d.messages_lost == Some(0)),
+            "{summary:?}"
+        );
         if damaged > 0 {
-            assert_eq!(reader.damage()[0].offset as usize, header_len);
+            assert_eq!(chunks[0].offset as usize, header_len);
         }
     }
 }

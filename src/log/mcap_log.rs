@@ -147,6 +147,10 @@ impl LogWriter {
                 path: path.to_path_buf(),
                 source,
             })?;
+        // A log written under a temporary name is renamed only once complete, so closing and
+        // syncing chunks by the clock buys it nothing, and would make its bytes depend on how
+        // fast the machine ran: chunks close by size alone and the file is synced at the end.
+        let live = temp.is_none();
         Ok(LogWriter {
             path: path.to_path_buf(),
             writer: Some(writer),
@@ -155,8 +159,12 @@ impl LogWriter {
             channels: HashMap::new(),
             sequences: HashMap::new(),
             last_flush: Instant::now(),
-            flush_interval: Duration::from_secs(1),
-            sync_chunks: true,
+            flush_interval: if live {
+                Duration::from_secs(1)
+            } else {
+                Duration::MAX
+            },
+            sync_chunks: live,
             messages: 0,
             temp,
         })
@@ -727,18 +735,26 @@ impl<R: Read + Seek> McapReader<R> {
             at += 9 + len as usize;
         }
         // An index entry is used only where the file holds that chunk (a spliced or rewritten
-        // file can carry a stale summary whose CRC still holds).
+        // file can carry a stale summary whose CRC still holds), or, where the chunk itself is
+        // damaged (zeroed, a flipped header bit), where its message index records still stand
+        // at the offsets the entry gives: then the summary describes this very file and counts
+        // the messages the damage cost.
         let mut verified = Vec::with_capacity(self.indexed_chunks.len());
         for c in std::mem::take(&mut self.indexed_chunks) {
             let mut head = [0u8; 9];
-            if c.start
+            let chunk_there = c
+                .start
                 .checked_add(c.length)
                 .is_some_and(|end| end <= self.len)
                 && self.read_exact_at(c.start, &mut head).is_ok()
                 && head[0] == op::CHUNK
                 && u64::from_le_bytes(head[1..9].try_into().expect("8 bytes")).checked_add(9)
-                    == Some(c.length)
-            {
+                    == Some(c.length);
+            let indexes_there = !c.message_index_offsets.is_empty()
+                && c.message_index_offsets
+                    .iter()
+                    .all(|&at| self.message_index_entries_at(at).is_some());
+            if chunk_there || indexes_there {
                 verified.push(c);
             }
         }
@@ -761,18 +777,24 @@ impl<R: Read + Seek> McapReader<R> {
             .collect();
         let mut total = 0;
         for at in offsets {
-            let mut head = [0u8; 15];
-            if at + 15 > self.len || self.read_exact_at(at, &mut head).is_err() {
-                return None;
-            }
-            let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
-            let entries = u32::from_le_bytes(head[11..15].try_into().expect("4 bytes")) as u64;
-            if head[0] != op::MESSAGE_INDEX || len != 6 + entries || !entries.is_multiple_of(16) {
-                return None;
-            }
-            total += entries / 16;
+            total += self.message_index_entries_at(at)?;
         }
         Some(total)
+    }
+
+    /// How many messages the message index record at `at` lists, `None` where no well-formed
+    /// message index record starts there.
+    fn message_index_entries_at(&mut self, at: u64) -> Option<u64> {
+        let mut head = [0u8; 15];
+        if at.checked_add(15).is_none_or(|end| end > self.len)
+            || self.read_exact_at(at, &mut head).is_err()
+        {
+            return None;
+        }
+        let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        let bytes = u32::from_le_bytes(head[11..15].try_into().expect("4 bytes")) as u64;
+        (head[0] == op::MESSAGE_INDEX && len == 6 + bytes && bytes.is_multiple_of(16))
+            .then_some(bytes / 16)
     }
 
     fn take_definition(&mut self, record: Record<'static>) {
