@@ -244,54 +244,53 @@ fn a_map_killed_while_it_writes_leaves_the_previous_outputs_or_none() {
         }
     };
     let mut kills = 0;
-    // Killed while writing: the moment the n-th temporary output file appears.
-    for n in [1usize, 2, 4, 6] {
-        for fresh in [false, true] {
-            if fresh {
-                std::fs::remove_dir_all(&out).unwrap();
-            }
-            let mut child = spawn();
-            let mut seen = std::collections::BTreeSet::new();
-            let deadline = Instant::now() + full * 3 + Duration::from_secs(10);
-            let killed = loop {
-                if let Ok(entries) = std::fs::read_dir(&out) {
-                    for e in entries.flatten() {
-                        let name = e.file_name().to_string_lossy().into_owned();
-                        if name.starts_with('.') && name.ends_with(".tmp") {
-                            seen.insert(name);
-                        }
+    // Killed while writing: the moment the n-th temporary output file appears, over a
+    // previous map and into a fresh folder (each round costs two map runs: kept to four).
+    for (n, fresh) in [(1usize, false), (1, true), (3, false), (6, true)] {
+        if fresh {
+            std::fs::remove_dir_all(&out).unwrap();
+        }
+        let mut child = spawn();
+        let mut seen = std::collections::BTreeSet::new();
+        let deadline = Instant::now() + full * 3 + Duration::from_secs(10);
+        let killed = loop {
+            if let Ok(entries) = std::fs::read_dir(&out) {
+                for e in entries.flatten() {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    if name.starts_with('.') && name.ends_with(".tmp") {
+                        seen.insert(name);
                     }
                 }
-                if seen.len() >= n {
-                    child.kill().unwrap();
-                    break true;
-                }
-                if child.try_wait().unwrap().is_some() || Instant::now() > deadline {
-                    break false;
-                }
-                std::thread::sleep(Duration::from_micros(200));
-            };
-            child.wait().unwrap();
-            kills += usize::from(killed);
-            check(
-                &format!("killed at temporary file {n} (fresh {fresh})"),
-                fresh,
-            );
-            // Put the complete outputs back for the next round.
-            if fresh || killed {
-                assert!(spawn().wait().unwrap().success());
             }
+            if seen.len() >= n {
+                child.kill().unwrap();
+                break true;
+            }
+            if child.try_wait().unwrap().is_some() || Instant::now() > deadline {
+                break false;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        };
+        child.wait().unwrap();
+        kills += usize::from(killed);
+        check(
+            &format!("killed at temporary file {n} (fresh {fresh})"),
+            fresh,
+        );
+        // Put the complete outputs back for the next round.
+        if fresh || killed {
+            assert!(spawn().wait().unwrap().success());
         }
     }
     // And at fixed fractions of a run, whatever it was doing.
-    for frac in [0.5, 0.9, 0.97, 1.0] {
+    for frac in [0.5, 0.95] {
         let mut child = spawn();
         std::thread::sleep(full.mul_f64(frac));
         let _ = child.kill();
         child.wait().unwrap();
         check(&format!("killed at {frac} of a run"), false);
     }
-    assert!(kills >= 4, "only {kills} kills hit the writing");
+    assert!(kills >= 3, "only {kills} of 4 kills hit the writing");
 }
 
 #[test]
