@@ -165,6 +165,7 @@ fn s(p: &Path) -> &str {
 
 #[test]
 fn the_png_bomb_is_a_real_one() {
+    let _exclusive = crate::common::cpu_exclusive();
     // The fixture decodes (small version): the generator writes valid PNG, so the big one is
     // a bomb for a decoder without a limit, not merely a broken file.
     let img = lidarcam::image_decode::decode_bytes(&png_bomb(300, 200)).unwrap();

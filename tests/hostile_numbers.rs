@@ -72,6 +72,7 @@ fn rig_path() -> PathBuf {
 
 #[test]
 fn every_subcommand_refuses_bad_numbers_by_option_and_range() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("hostile-numbers");
     let rig = rig_path();
     let rig = rig.to_str().unwrap();
@@ -452,6 +453,7 @@ fn every_subcommand_refuses_bad_numbers_by_option_and_range() {
 
 #[test]
 fn every_number_of_a_rig_is_checked_and_named_with_its_line() {
+    let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("hostile-rig-numbers");
     let base = std::fs::read_to_string(rig_path()).unwrap();
     let log = dir.join("drive.mcap");

@@ -564,13 +564,47 @@ pub fn poses_from_log(
             .collect();
         (!members.is_empty()).then(|| median_v(&tracks[l], &members))
     };
+    // A longer gap is bridged too when the board demonstrably stayed put across it: some
+    // LiDAR saw the V all through the gap (no run without it longer than `max_gap_s`) and
+    // every V any LiDAR found in the gap is where it stood before. (A single-scan detector
+    // can miss the V in several scans in a row on one LiDAR while the other sees it steady.)
+    let stayed_put = |l: usize, (a, b): (f64, f64), centre: &ScanV| {
+        let in_gap: Vec<&TrackedScan> = tracks[l]
+            .iter()
+            .filter(|t| t.v.is_some() && t.span.1 > a && t.span.0 < b)
+            .collect();
+        let all_close = in_gap.iter().all(|t| {
+            close(
+                t.v.as_ref().expect("filtered on a V"),
+                centre,
+                cfg.apex_tolerance_m,
+                cfg,
+            )
+        });
+        let mut seen_to = a;
+        let mut seen_throughout = true;
+        for t in &in_gap {
+            seen_throughout &= t.span.0 - seen_to <= cfg.max_gap_s;
+            seen_to = seen_to.max(t.span.1);
+        }
+        seen_throughout &= b - seen_to <= cfg.max_gap_s;
+        (all_close, seen_throughout)
+    };
     let mut merged: Vec<(f64, f64)> = Vec::new();
     for span in spans {
         if let Some(last) = merged.last_mut()
-            && span.0 - last.1 <= cfg.max_gap_s
-            && (0..lidars.len()).all(|l| match (median_in(l, *last), median_in(l, span)) {
-                (Some(x), Some(y)) => close(&x, &y, cfg.apex_tolerance_m, cfg),
-                _ => false,
+            && let Some(centres) = (0..lidars.len())
+                .map(|l| match (median_in(l, *last), median_in(l, span)) {
+                    (Some(x), Some(y)) if close(&x, &y, cfg.apex_tolerance_m, cfg) => Some(x),
+                    _ => None,
+                })
+                .collect::<Option<Vec<ScanV>>>()
+            && (span.0 - last.1 <= cfg.max_gap_s || {
+                let gap = (last.1, span.0);
+                let seen: Vec<(bool, bool)> = (0..lidars.len())
+                    .map(|l| stayed_put(l, gap, &centres[l]))
+                    .collect();
+                seen.iter().all(|s| s.0) && seen.iter().any(|s| s.1)
             })
         {
             last.1 = last.1.max(span.1);
