@@ -97,9 +97,98 @@ pub fn spool_stream(
     };
     let mut to = File::create(&spooled.path)?;
     to.write_all(&head[..got])?;
-    io::copy(&mut from, &mut to)?;
+    // A stream has no size to check first: the copy stops before it fills the disk.
+    let mut guard = DiskGuard::new(&spooled.path, None);
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = match from.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        guard.wrote(n as u64).map_err(|why| {
+            io::Error::new(
+                io::ErrorKind::StorageFull,
+                format!("copying the stream to {}: {why}", spooled.path.display()),
+            )
+        })?;
+        to.write_all(&buf[..n])?;
+    }
     to.sync_all()?;
     Ok(spooled)
+}
+
+/// Space a spooled stream or a decompressed file leaves free on its disk: 1 GiB, so that
+/// the user's own recordings on the same disk never run out of room because of lidarcam.
+pub const KEEP_FREE_BYTES: u64 = 1 << 30;
+
+/// Bytes free to an unprivileged writer on the file system holding `path`, `None` where the
+/// system cannot say.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: a NUL-terminated path and a zeroed statvfs the call fills in.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        return None;
+    }
+    Some((st.f_bavail as u64).saturating_mul(st.f_frsize as u64))
+}
+
+/// Watches a file being written from data whose size is not known before (a stream, a
+/// decompression): refuses to go past `limit` bytes, or past the point where the file's disk
+/// would have less than [`KEEP_FREE_BYTES`] free (checked every 64 MiB written).
+pub struct DiskGuard {
+    path: PathBuf,
+    limit: Option<u64>,
+    written: u64,
+    next_check: u64,
+}
+
+impl DiskGuard {
+    const CHECK_EVERY: u64 = 64 << 20;
+
+    pub fn new(path: &Path, limit: Option<u64>) -> DiskGuard {
+        DiskGuard {
+            path: path.to_path_buf(),
+            limit,
+            written: 0,
+            next_check: 0,
+        }
+    }
+
+    /// Bytes written so far.
+    pub fn written(&self) -> u64 {
+        self.written
+    }
+
+    /// Counts `n` more bytes about to be written; `Err` says why they may not be.
+    pub fn wrote(&mut self, n: u64) -> Result<(), String> {
+        let total = self.written + n;
+        if let Some(limit) = self.limit
+            && total > limit
+        {
+            return Err(format!(
+                "more than the {limit} bytes allowed ({} written)",
+                self.written
+            ));
+        }
+        if total >= self.next_check {
+            if let Some(free) = free_bytes(&self.path)
+                && free < KEEP_FREE_BYTES + n
+            {
+                return Err(format!(
+                    "stopped after {} bytes with {free} bytes left free on the disk (at least \
+                     {KEEP_FREE_BYTES} are kept free)",
+                    self.written
+                ));
+            }
+            self.next_check = total + Self::CHECK_EVERY;
+        }
+        self.written = total;
+        Ok(())
+    }
 }
 
 // Reading an input whole with a size bound, whatever it is: a regular file is read whole if it
@@ -162,6 +251,23 @@ mod tests {
         // SAFETY: a NUL-terminated path.
         assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
         p
+    }
+
+    #[test]
+    fn the_disk_guard_stops_at_its_limit_and_knows_the_free_space() {
+        let dir = std::env::temp_dir();
+        let free = free_bytes(&dir).expect("statvfs of the temporary folder");
+        assert!(free > 0);
+        let mut g = DiskGuard::new(&dir, Some(100));
+        g.wrote(60).unwrap();
+        g.wrote(40).unwrap();
+        let e = g.wrote(1).unwrap_err();
+        assert!(e.contains("100 bytes allowed (100 written)"), "{e}");
+        assert_eq!(g.written(), 100);
+        // Without a limit, a write that would leave less than KEEP_FREE_BYTES is refused.
+        let mut g = DiskGuard::new(&dir, None);
+        let e = g.wrote(free).unwrap_err();
+        assert!(e.contains("left free on the disk"), "{e}");
     }
 
     #[test]

@@ -48,6 +48,11 @@ pub enum RigError {
         name: String,
         available: String,
     },
+    #[error(
+        "rig file {path} declares nothing (no [base], [[lidar2d]], [[camera]] or [lidar3d]): \
+         is it a rig file?"
+    )]
+    NoSensors { path: PathBuf },
     #[error("cannot write rig file {path}")]
     Write {
         path: PathBuf,
@@ -55,6 +60,9 @@ pub enum RigError {
         source: std::io::Error,
     },
 }
+
+/// The largest rig file read: real ones are a few kB.
+pub const MAX_RIG_BYTES: u64 = 16 << 20;
 
 /// Widest or tallest camera image, pixels: beyond 16K a size is a typo, and every image
 /// buffer is allocated from it.
@@ -448,11 +456,31 @@ impl Rig {
 
     /// Reads and checks a rig file.
     pub fn load(path: &Path) -> Result<Rig, RigError> {
-        let src = std::fs::read_to_string(path).map_err(|source| RigError::Read {
+        // Bounded: a rig is a few kB, and `/dev/zero` given as one must not be read to its end.
+        let bytes =
+            crate::input::read_bounded(path, MAX_RIG_BYTES).map_err(|source| RigError::Read {
+                path: path.into(),
+                source,
+            })?;
+        let src = String::from_utf8(bytes).map_err(|e| RigError::Read {
             path: path.into(),
-            source,
+            source: std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!(
+                    "not UTF-8 text (byte {} is not valid UTF-8): a rig is a TOML file",
+                    e.utf8_error().valid_up_to()
+                ),
+            ),
         })?;
-        Self::from_toml_str(&src, path)
+        let rig = Self::from_toml_str(&src, path)?;
+        if rig.lidars.is_empty()
+            && rig.cameras.is_empty()
+            && rig.lidar3d.is_none()
+            && rig.base.is_none()
+        {
+            return Err(RigError::NoSensors { path: path.into() });
+        }
+        Ok(rig)
     }
 
     /// Writes the rig as TOML, with a header comment.

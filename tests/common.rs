@@ -78,3 +78,87 @@ pub fn assert_pose_skipped<'a>(
     );
     entry
 }
+
+/// A `lidarcam` child process whose peak memory and run time are measured: stdin empty, the
+/// output pipes read on threads (a chatty child never blocks on a full pipe).
+pub struct Measured {
+    child: std::process::Child,
+    started: std::time::Instant,
+    out: std::thread::JoinHandle<String>,
+    err: std::thread::JoinHandle<String>,
+}
+
+/// How a [`Measured`] run ended.
+pub struct MeasuredOutcome {
+    /// Exited with status 0.
+    pub ok: bool,
+    /// Exited by a signal (a crash, or killed past its deadline).
+    pub signalled: bool,
+    /// Still running at the deadline: killed.
+    pub timed_out: bool,
+    pub stdout: String,
+    pub stderr: String,
+    /// Peak resident memory, kB (`ru_maxrss` from `wait4`).
+    pub peak_kb: i64,
+    pub seconds: f64,
+}
+
+impl Measured {
+    pub fn spawn(args: &[&str]) -> Measured {
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(env!("CARGO_BIN_EXE_lidarcam"))
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let reader = |mut r: Box<dyn std::io::Read + Send>| {
+            std::thread::spawn(move || {
+                let mut s = String::new();
+                r.read_to_string(&mut s).ok();
+                s
+            })
+        };
+        let out = reader(Box::new(child.stdout.take().unwrap()));
+        let err = reader(Box::new(child.stderr.take().unwrap()));
+        Measured {
+            child,
+            started: std::time::Instant::now(),
+            out,
+            err,
+        }
+    }
+
+    /// Waits for the child, killing it once `deadline` has passed since it started.
+    pub fn finish(mut self, deadline: std::time::Duration) -> MeasuredOutcome {
+        let pid = self.child.id() as libc::pid_t;
+        let mut status = 0;
+        // SAFETY: a zeroed rusage is a valid out-parameter; `pid` is our own child, reaped
+        // here (and not by `Child::wait`) so that its resource usage is ours to read.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        let mut timed_out = false;
+        loop {
+            let r = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut usage) };
+            assert!(r >= 0, "wait4 failed");
+            if r == pid {
+                break;
+            }
+            if !timed_out && self.started.elapsed() > deadline {
+                timed_out = true;
+                let _ = self.child.kill();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let seconds = self.started.elapsed().as_secs_f64();
+        MeasuredOutcome {
+            ok: libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0,
+            signalled: libc::WIFSIGNALED(status),
+            timed_out,
+            stdout: self.out.join().unwrap(),
+            stderr: self.err.join().unwrap(),
+            peak_kb: usage.ru_maxrss,
+            seconds,
+        }
+    }
+}

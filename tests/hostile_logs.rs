@@ -339,7 +339,6 @@ fn repair_refuses_its_input_under_any_name_and_leaves_no_temp_file() {
 
 #[test]
 fn damaged_bz2_chunks_of_a_ros1_bag_hand_out_nothing_damaged() {
-    let _exclusive = crate::common::cpu_exclusive();
     // bz2 always carries block CRCs. (The lz4 fixture's frames, written by python-lz4 with its
     // defaults, carry no content checksum: damage to their literals cannot be detected, and
     // this test fails on them. roslz4, which `rosbag record --lz4` uses, writes one.)

@@ -15,37 +15,8 @@ const GIB_KB: i64 = 1 << 20;
 
 /// Runs `lidarcam args`, returns (success, stdout + stderr, peak RSS in kB).
 fn run_measured(args: &[&str]) -> (bool, String, i64) {
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_lidarcam"))
-        .args(args)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pid = child.id() as libc::pid_t;
-    // Read the pipes on threads, so a chatty child cannot block on a full pipe.
-    let mut child = child;
-    let mut out = child.stdout.take().unwrap();
-    let mut err = child.stderr.take().unwrap();
-    let t_out = std::thread::spawn(move || {
-        let mut s = String::new();
-        std::io::Read::read_to_string(&mut out, &mut s).ok();
-        s
-    });
-    let t_err = std::thread::spawn(move || {
-        let mut s = String::new();
-        std::io::Read::read_to_string(&mut err, &mut s).ok();
-        s
-    });
-    let mut status = 0;
-    // SAFETY: a zeroed rusage is a valid out-parameter; `pid` is our own child, reaped here
-    // (and not by `Child::wait`) so that its resource usage is ours to read.
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
-    assert_eq!(r, pid, "wait4 failed");
-    let text = format!("{}{}", t_out.join().unwrap(), t_err.join().unwrap());
-    let ok = libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0;
-    (ok, text, usage.ru_maxrss)
+    let o = crate::common::Measured::spawn(args).finish(std::time::Duration::from_secs(120));
+    (o.ok, format!("{}{}", o.stdout, o.stderr), o.peak_kb)
 }
 
 fn check_bounded(what: &str, args: &[&str], cause: &[&str]) -> String {

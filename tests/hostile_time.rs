@@ -99,6 +99,33 @@ fn lidar_scan_gives_up_on_a_device_sending_only_junk() {
 }
 
 #[test]
+fn lidar_info_gives_up_on_a_port_that_never_answers() {
+    let _exclusive = crate::common::cpu_exclusive();
+    // A pseudo-terminal nobody answers on. (The emulator's faults do not stop it answering:
+    // the driver finds its answers through junk and retries through drops.)
+    let (_master, slave) = serialport::TTYPort::pair().unwrap();
+    let port = serialport::SerialPort::name(&slave).unwrap();
+    let r = run(&["lidar", "info", "--port", &port, "--timeout", "2"]);
+    assert!(
+        r.seconds < 2.0 + SLACK_S,
+        "{:.1} s for a 2 s timeout: {}",
+        r.seconds,
+        r.stderr
+    );
+    assert_eq!(r.status, Some(1), "{}", r.stderr);
+    assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("GET_INFO"),
+        "names what it waited for: {}",
+        r.stderr
+    );
+    // The option is checked where it enters.
+    let r = run(&["lidar", "info", "--port", &port, "--timeout", "nan"]);
+    assert_eq!(r.status, Some(2), "{}", r.stderr);
+    assert!(r.stderr.contains("--timeout"), "{}", r.stderr);
+}
+
+#[test]
 fn lidar_scan_gives_up_on_a_line_that_drops_most_bytes() {
     let _exclusive = crate::common::cpu_exclusive();
     let r = scan_under(

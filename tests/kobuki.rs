@@ -424,7 +424,6 @@ fn the_cli_clamps_a_fast_command_to_the_base_limit_and_refuses_absurd_ones() {
 
 #[test]
 fn the_driver_and_the_emulator_hold_every_command_to_the_limits() {
-    let _exclusive = crate::common::cpu_exclusive();
     use lidarcam::kobuki::VelocityLimits;
     use lidarcam::kobuki::protocol::base_control;
     let _exclusive = crate::common::cpu_exclusive();

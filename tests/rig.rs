@@ -448,7 +448,6 @@ fn rig_draft_says_what_a_log_lacks_and_keeps_an_existing_file() {
 /// S1 on `/scan` and a Livox cloud, without odometry.
 #[test]
 fn rig_draft_of_a_mixed_real_robot_log() {
-    let _exclusive = crate::common::cpu_exclusive();
     use lidarcam::log::msgs::{
         Header, ImageMsg, PointCloud2Msg, PointFieldMsg, Time, TransformStampedMsg,
     };

@@ -15,6 +15,7 @@ mod hostile_logs;
 mod hostile_memory;
 mod hostile_numbers;
 mod hostile_outputs;
+mod hostile_sweep;
 mod hostile_time;
 mod images;
 mod kobuki;

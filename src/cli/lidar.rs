@@ -33,6 +33,10 @@ pub enum LidarCommand {
         port: String,
         #[arg(long, default_value_t = 115_200, value_parser = count_in(1u32, MAX_BAUD))]
         baud: u32,
+        /// Give up after waiting this many seconds for the device's answers (identity,
+        /// health, scan modes), saying which answer never came; the exit status is 1.
+        #[arg(long, default_value_t = 10.0, value_parser = parse_timeout)]
+        timeout: f64,
         #[arg(long)]
         json: bool,
     },
@@ -184,8 +188,15 @@ pub fn interrupted() -> Arc<AtomicBool> {
 
 pub fn run(cmd: LidarCommand) -> Result<()> {
     match cmd {
-        LidarCommand::Info { port, baud, json } => {
-            let mut lidar = Rplidar::connect(RplidarConfig::new(&port, baud))?;
+        LidarCommand::Info {
+            port,
+            baud,
+            timeout,
+            json,
+        } => {
+            let mut config = RplidarConfig::new(&port, baud);
+            config.wait_limit = Some(Duration::from_secs_f64(timeout));
+            let mut lidar = Rplidar::connect(config)?;
             let health = lidar.health()?;
             let (modes, typical) = lidar.scan_modes()?;
             let info = lidar.info().clone();
@@ -352,6 +363,16 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
                     decoded.stats.implausible_records
                 );
             }
+            // What was found is printed either way; a capture without one sample is no
+            // capture of an RPLiDAR (empty, the wrong file, a line at the wrong baud rate).
+            anyhow::ensure!(
+                decoded.stats.samples > 0,
+                "{}: no RPLiDAR sample in its {} bytes ({} skipped as not RPLiDAR data): is it a \
+                 capture (`lidar scan --capture`, `record --capture-dir`)?",
+                input.display(),
+                bytes.len(),
+                decoded.stats.skipped_bytes
+            );
         }
         LidarCommand::Emulate {
             link,

@@ -81,17 +81,21 @@ pub struct Detection {
     pub timings_ms: [f64; 3],
 }
 
+/// The largest model file read: the shipped model is about 1 MB.
+pub const MAX_MODEL_BYTES: u64 = 256 << 20;
+
 impl ContourDetector {
     /// Loads an ONNX model file.
     pub fn load(path: &Path) -> Result<ContourDetector, ContourError> {
-        if !path.is_file() {
-            return Err(ContourError::Model {
+        // Read with a bound (a model is a few MB; `/dev/zero` is not read to its end) and
+        // the system's own cause: missing, a folder, a FIFO nobody writes to.
+        let bytes =
+            crate::input::read_bounded(path, MAX_MODEL_BYTES).map_err(|e| ContourError::Model {
                 path: path.to_path_buf(),
-                message: "no such file".into(),
-            });
-        }
+                message: e.to_string(),
+            })?;
         let model = tract_onnx::onnx()
-            .model_for_path(path)
+            .model_for_read(&mut std::io::Cursor::new(bytes))
             .map_err(|e| ContourError::Model {
                 path: path.to_path_buf(),
                 message: format!("{e:#}"),

@@ -70,8 +70,23 @@ impl LogReader {
             path: path.to_path_buf(),
             source,
         };
+        // The readers seek, and a plain open of a FIFO waits for a writer for ever: a stream
+        // is refused here at once (`map` copies one to a file first, see `input::spool_stream`).
+        if crate::input::is_stream(path) {
+            return Err(io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a pipe or FIFO, and this command reads a log from a file (it seeks); save \
+                 the stream to a file first (`lidarcam map --log` reads a stream itself)",
+            )));
+        }
         let mut start = [0u8; 16];
         let mut f = File::open(path).map_err(io)?;
+        if !f.metadata().map_err(io)?.is_file() {
+            return Err(io(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "not a regular file or a rosbag2 directory (a device?): give the log's path",
+            )));
+        }
         let mut got = 0;
         while got < start.len() {
             match f.read(&mut start[got..]).map_err(io)? {

@@ -446,9 +446,29 @@ impl Drop for TempFile {
     }
 }
 
+/// The most a storage file may decompress to, against its compressed size: zstd packs real
+/// sensor data 2-10 times, and a file past 1000 times (and past 1 GiB) is taken for a
+/// decompression bomb.
+const MAX_FILE_EXPANSION: u64 = 1000;
+/// Files decompress to at least this much, whatever their compressed size.
+const MIN_FILE_DECOMPRESSION_LIMIT: u64 = 1 << 30;
+
 /// Decompresses a zstd file into a temporary file. What decompresses before damage is kept
-/// (and the damage returned), so a cut-short file still gives its first messages.
+/// (and the damage returned), so a cut-short file still gives its first messages. The output
+/// is bounded ([`MAX_FILE_EXPANSION`], and the disk's free space): past the bound, what
+/// decompressed so far is kept and the rest is reported, not written.
 fn decompress_to_temp(path: &Path) -> Result<(TempFile, Option<String>), LogError> {
+    let compressed = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let limit = compressed
+        .saturating_mul(MAX_FILE_EXPANSION)
+        .max(MIN_FILE_DECOMPRESSION_LIMIT);
+    decompress_to_temp_within(path, limit)
+}
+
+fn decompress_to_temp_within(
+    path: &Path,
+    limit: u64,
+) -> Result<(TempFile, Option<String>), LogError> {
     let io = |source| LogError::Io {
         path: path.to_path_buf(),
         source,
@@ -460,16 +480,27 @@ fn decompress_to_temp(path: &Path) -> Result<(TempFile, Option<String>), LogErro
         zstd::stream::read::Decoder::new(BufReader::new(File::open(path).map_err(io)?))
             .map_err(io)?;
     let mut buf = vec![0u8; 1 << 16];
-    let mut total = 0u64;
+    let mut guard = crate::input::DiskGuard::new(&temp.0, Some(limit));
     let failure = loop {
         match decoder.read(&mut buf) {
             Ok(0) => break None,
             Ok(n) => {
+                if let Err(why) = guard.wrote(n as u64) {
+                    break Some(format!(
+                        "zstd: decompressing into {}: {why}; taken for a decompression bomb \
+                         (or a disk too full), the rest of the file is not read",
+                        temp.0.display()
+                    ));
+                }
                 out.write_all(&buf[..n]).map_err(io)?;
-                total += n as u64;
             }
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => break Some(format!("zstd: {e} after {total} decompressed bytes")),
+            Err(e) => {
+                break Some(format!(
+                    "zstd: {e} after {} decompressed bytes",
+                    guard.written()
+                ));
+            }
         }
     };
     out.flush().map_err(io)?;
@@ -855,6 +886,29 @@ mod tests {
 
     fn plan(yaml: &str) -> Result<Plan, String> {
         parse_metadata(Path::new("bag/metadata.yaml"), yaml).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_storage_file_decompressing_past_its_bound_keeps_what_came_before() {
+        let path = std::env::temp_dir().join(format!(
+            "lidarcam-rosbag2-bomb-{}.db3.zstd",
+            std::process::id()
+        ));
+        let data: Vec<u8> = (0..8u32 << 20).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&path, zstd::encode_all(&data[..], 3).unwrap()).unwrap();
+        let (temp, failure) = decompress_to_temp_within(&path, 1 << 20).unwrap();
+        let why = failure.expect("the bound is reported");
+        assert!(why.contains("decompression bomb"), "{why}");
+        assert!(why.contains("1048576 bytes allowed"), "{why}");
+        // What decompressed within the bound is kept, byte for byte.
+        let kept = std::fs::read(&temp.0).unwrap();
+        assert!(kept.len() <= 1 << 20 && kept.len() > (1 << 20) - (1 << 16));
+        assert_eq!(kept[..], data[..kept.len()]);
+        // Within the bound it is read whole.
+        let (temp, failure) = decompress_to_temp_within(&path, 16 << 20).unwrap();
+        assert_eq!(failure, None);
+        assert_eq!(std::fs::read(&temp.0).unwrap(), data);
+        std::fs::remove_file(&path).unwrap();
     }
 
     #[test]
