@@ -173,7 +173,9 @@ mod detector {
         let _exclusive = crate::common::cpu_exclusive();
         let missing = Path::new("/nonexistent/contour.onnx");
         match ContourDetector::load(missing) {
-            Err(ContourError::Model { message, .. }) => assert!(message.contains("no such file")),
+            Err(ContourError::Model { message, .. }) => {
+                assert!(message.contains("No such file or directory"), "{message}")
+            }
             other => panic!("{:?}", other.err()),
         }
         let dir = tempdir("contour-bad-model");

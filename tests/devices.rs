@@ -441,7 +441,8 @@ fn cli_bad_input_gets_clear_errors() {
     let (ok, _, err) = lidarcam(&["lidar", "decode", "--input", missing.to_str().unwrap()]);
     assert!(!ok);
     assert!(err.contains(missing.to_str().unwrap()), "{err}");
-    // Random bytes decode to nothing, every byte accounted as skipped.
+    // Random bytes decode to nothing, every byte accounted as skipped: the JSON says so, and
+    // the command fails (a capture without one sample is not a capture).
     let junk = link_path("junk-capture.bin");
     let bytes: Vec<u8> = (0..5000u32)
         .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
@@ -454,7 +455,9 @@ fn cli_bad_input_gets_clear_errors() {
         junk.to_str().unwrap(),
         "--json",
     ]);
-    assert!(ok, "{err}");
+    assert!(!ok, "exit 0 on junk");
+    assert!(err.contains("no RPLiDAR sample"), "{err}");
+    assert!(err.contains(junk.to_str().unwrap()), "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["scans"].as_array().unwrap().len(), 0);
     assert!(v["skipped_bytes"].as_u64().unwrap() > 4900, "{v}");
