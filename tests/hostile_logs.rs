@@ -223,6 +223,34 @@ fn damaged_mcap_logs_keep_every_intact_message_and_repair_writes_exactly_those()
 }
 
 #[test]
+fn a_message_index_turned_message_by_one_bit_is_not_handed_out() {
+    let _exclusive = crate::common::cpu_exclusive();
+    // Found by fuzzing (`damaged_mcap`): bit 1 of a message index record's opcode (0x07)
+    // makes it a message record (0x05) between chunks, whose bytes no CRC covers.
+    let (_, bytes) = drive_log();
+    let chunks = damage::chunks(bytes);
+    let at = chunks[1].record.end;
+    assert_eq!(bytes[at], 0x07, "a message index follows the chunk");
+    let mut flipped = bytes.clone();
+    flipped[at] ^= 0x02;
+    let dir = tempdir("hostile-index-flip");
+    let path = dir.join("flipped.mcap");
+    std::fs::write(&path, &flipped).unwrap();
+    let (got, r) = read_all(&path);
+    assert_eq!(
+        damage::multiset(&got),
+        damage::multiset(&damage::mcap_messages(bytes)),
+        "every message, and nothing else"
+    );
+    let damage = r.damage().to_vec();
+    let d = damage
+        .iter()
+        .find(|d| d.offset == at as u64)
+        .unwrap_or_else(|| panic!("{damage:?}"));
+    assert_eq!(d.kind, "record", "{d:?}");
+}
+
+#[test]
 fn resync_is_linear_on_a_crafted_log() {
     let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("hostile-resync");

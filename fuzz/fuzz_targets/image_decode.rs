@@ -2,8 +2,8 @@
 //! or PNG, told by content) in colour and in grey, a `CompressedImage` under each format
 //! string drivers write, and a raw `sensor_msgs/Image` of each encoding with the geometry the
 //! input's first bytes give. No panic; every image decoded keeps within the pixel budget and
-//! has the size its header declares; colour and grey agree on whether the bytes decode and on
-//! the size; a raw image decodes only when its data holds every row it claims.
+//! has the size its header declares; bytes that decode in colour decode in grey too, to the
+//! same size; a raw image decodes only when its data holds every row it claims.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 use lidarcam::image_decode::{
@@ -55,7 +55,9 @@ fuzz_target!(
     if let (Ok(c), Ok(g)) = (&colour, &grey) {
         assert_eq!((c.width(), c.height()), g.dimensions());
     }
-    assert_eq!(colour.is_ok(), grey.is_ok(), "colour and grey disagree");
+    // Grey does less of the work (a JPEG's luma alone), so it may decode bytes whose colour
+    // part is damaged; the other way round would mean the grey path refuses a good image.
+    assert!(!colour.is_ok() || grey.is_ok(), "colour decodes, grey does not");
 
     for format in FORMATS {
         if let Ok(img) = decode_compressed(format, data) {

@@ -876,6 +876,17 @@ impl<R: Read + Seek> McapReader<R> {
                 Ok(true)
             }
             Record::DataEnd(_) | Record::Footer(_) => Ok(false),
+            // Writers put every message of a chunked file in a chunk, where a CRC covers it;
+            // a message record between chunks is most likely another record whose opcode
+            // byte was damaged (a flipped bit turns a message index, 0x07, into 0x05), and
+            // its bytes are unverified: reported, not handed out. (Found by fuzzing.)
+            Record::Message { .. } if self.chunked => Err(Bad {
+                kind: "record",
+                message: "a message record outside any chunk of a chunked file (a damaged \
+                          record, most likely): not used"
+                    .into(),
+                next: Some(next),
+            }),
             other => {
                 self.take_inner(other.into_owned());
                 Ok(true)
