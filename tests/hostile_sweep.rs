@@ -451,20 +451,13 @@ fn every_command_meets_every_hostile_input_with_a_named_cause_in_bounded_time_an
     let mut failures = Vec::new();
     let mut runs = 0;
     let mut fifos = Vec::new();
-    for (k, slot) in slots(&v, &v.dir.join("out")).iter().enumerate() {
+    let count = slots(&v, &v.dir).len();
+    for k in 0..count {
         // A fresh output folder per slot: no run sees another's outputs.
         let out = v.dir.join(format!("out-{k}"));
         let _ = std::fs::remove_dir_all(&out);
         std::fs::create_dir_all(&out).unwrap();
-        let slot = Slot {
-            name: slot.name,
-            args: slot
-                .args
-                .iter()
-                .map(|a| a.replace(&s(&v.dir.join("out")), &s(&out)))
-                .collect(),
-            valid: slot.valid.clone(),
-        };
+        let slot = slots(&v, &out).swap_remove(k);
         for h in hostile_inputs(&v.dir, &slot, k) {
             let args = args_with(&slot, &h.path);
             let a: Vec<&str> = args.iter().map(String::as_str).collect();

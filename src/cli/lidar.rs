@@ -186,6 +186,14 @@ pub fn interrupted() -> Arc<AtomicBool> {
     .clone()
 }
 
+/// Connects to the RPLiDAR at `port`, every wait of the driver bounded by `timeout_s`
+/// (`--timeout`).
+fn connect_within(port: &str, baud: u32, timeout_s: f64) -> Result<Rplidar> {
+    let mut config = RplidarConfig::new(port, baud);
+    config.wait_limit = Some(Duration::from_secs_f64(timeout_s));
+    Ok(Rplidar::connect(config)?)
+}
+
 pub fn run(cmd: LidarCommand) -> Result<()> {
     match cmd {
         LidarCommand::Info {
@@ -194,9 +202,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             timeout,
             json,
         } => {
-            let mut config = RplidarConfig::new(&port, baud);
-            config.wait_limit = Some(Duration::from_secs_f64(timeout));
-            let mut lidar = Rplidar::connect(config)?;
+            let mut lidar = connect_within(&port, baud, timeout)?;
             let health = lidar.health()?;
             let (modes, typical) = lidar.scan_modes()?;
             let info = lidar.info().clone();
@@ -255,9 +261,7 @@ pub fn run(cmd: LidarCommand) -> Result<()> {
             timeout,
             json,
         } => {
-            let mut config = RplidarConfig::new(&port, baud);
-            config.wait_limit = Some(Duration::from_secs_f64(timeout));
-            let mut lidar = Rplidar::connect(config)?;
+            let mut lidar = connect_within(&port, baud, timeout)?;
             if let Some(path) = &capture {
                 let file = std::fs::File::create(path)
                     .with_context(|| format!("creating {}", path.display()))?;
