@@ -11,9 +11,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use lidarcam::devices::now_s;
 use lidarcam::live::emulate::{EmulateOptions, EmulatedWorld};
 use lidarcam::live::{CameraSource, RunConfig, run};
 use lidarcam::log::reader::LogReader;
@@ -23,6 +24,13 @@ use lidarcam::sim::drive::{DRIVE_START, Trajectory, drive_scene};
 use rand::SeedableRng;
 
 const CAMERA_FPS: f64 = 30.0;
+
+struct TopicStamps {
+    count: u64,
+    in_window: u64,
+    last: f64,
+    max_gap: f64,
+}
 
 fn bench_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("target/live-bench")
@@ -79,7 +87,6 @@ fn main() {
     let log = bench_dir().join("soak.mcap");
     let mut config = RunConfig::new(&rig_path);
     config.record = Some(log.clone());
-    config.duration = Some(Duration::from_secs_f64(seconds));
     config.cameras = vec![Some(CameraSource::Folder {
         dir: frames_dir.clone(),
         files,
@@ -92,39 +99,65 @@ fn main() {
         "live bench: {seconds} s, two A1s, the base at 50 Hz, a {CAMERA_FPS} FPS camera ({} KiB frames)",
         frame_bytes / 1024
     );
-    let report = run(&world.rig, config, Arc::new(AtomicBool::new(false))).unwrap();
+    // Dropped messages are counted over a window inside the run: what the emulators sent
+    // between two snapshots of their counters against what the log holds stamped between the
+    // same two host times. Totals would blame the pipeline for what the devices send while
+    // it connects and after it stops reading (on a loaded machine the stop took 0.7 s, 35
+    // base frames, which a total counts as lost).
+    let stop = Arc::new(AtomicBool::new(false));
+    let warmup = (seconds / 5.0).min(2.0);
+    let (report, window) = std::thread::scope(|scope| {
+        let watcher = scope.spawn(|| {
+            std::thread::sleep(Duration::from_secs_f64(warmup));
+            let first = (now_s(), world.stats());
+            std::thread::sleep(Duration::from_secs_f64(seconds - warmup));
+            let last = (now_s(), world.stats());
+            stop.store(true, Ordering::SeqCst);
+            (first, last)
+        });
+        let report = run(&world.rig, config, stop.clone());
+        stop.store(true, Ordering::SeqCst);
+        (report.unwrap(), watcher.join().unwrap())
+    });
     let emulated = world.stop();
+    let ((t0, at0), (t1, at1)) = window;
 
-    // Read the log back: per topic, the count and the largest gap between stamps.
-    let mut stamps: BTreeMap<String, (u64, f64, f64)> = BTreeMap::new();
+    // Read the log back: per topic, the count, the count inside the window and the largest
+    // gap between stamps.
+    let mut stamps: BTreeMap<String, TopicStamps> = BTreeMap::new();
     for m in LogReader::open(&log).unwrap() {
         let t = m.log_time_ns as f64 * 1e-9;
-        let e = stamps.entry(m.topic).or_insert((0, t, 0.0));
-        e.2 = e.2.max(t - e.1);
-        e.1 = t;
-        e.0 += 1;
+        let e = stamps.entry(m.topic).or_insert(TopicStamps {
+            count: 0,
+            in_window: 0,
+            last: t,
+            max_gap: 0.0,
+        });
+        e.max_gap = e.max_gap.max(t - e.last);
+        e.last = t;
+        e.count += 1;
+        e.in_window += (t0..t1).contains(&t) as u64;
     }
     let log_bytes = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
     let _ = std::fs::remove_file(&log);
-    let gap = |t: &str| stamps.get(t).map_or(f64::INFINITY, |s| s.2);
-    let count = |t: &str| stamps.get(t).map_or(0, |s| s.0);
-    // Dropped: a message a device sent that the log lacks. The emulators count what they sent
-    // until they were stopped, a moment after the run stopped reading: every base frame but
-    // those of that moment (up to 0.1 s, 5 frames), every revolution but the first (cut, as
-    // the SDK drops it) and those begun in that moment (up to 2), every camera frame the rate
-    // asks for. Gaps between stamps are
-    // printed too: an emulator starved of CPU skips frames on its own 20 ms grid (a gap, but
-    // nothing the pipeline lost).
+    let gap = |t: &str| stamps.get(t).map_or(f64::INFINITY, |s| s.max_gap);
+    let count = |t: &str| stamps.get(t).map_or(0, |s| s.count);
+    let in_window = |t: &str| stamps.get(t).map_or(0, |s| s.in_window);
+    // Dropped: a message a device sent in the window that the log lacks. Slack at each end
+    // of the window for what was on the wire at a snapshot (5 base frames, 0.1 s; one
+    // revolution) and for a camera frame's timing. Gaps between stamps are printed too: an
+    // emulator starved of CPU skips frames on its own 20 ms grid (a gap, but nothing the
+    // pipeline lost, and not counted as sent).
+    let base_sent = at1.base.frames_sent - at0.base.frames_sent;
+    let dropped_odom = in_window("/odom") + 5 < base_sent;
+    let lidar_sent = |i: usize| at1.lidars[i].1.revolutions - at0.lidars[i].1.revolutions;
+    let dropped_scans = in_window("/lidar_low/scan") + 2 < lidar_sent(0)
+        || in_window("/lidar_high/scan") + 2 < lidar_sent(1);
+    let images_expected = ((t1 - t0) * CAMERA_FPS).floor() as u64;
+    let dropped_images = in_window("/camera/image_raw/compressed") + 2 < images_expected;
+    // And the writer lost nothing a driver handed it.
     let device = |name: &str| report.devices.iter().find(|d| d.name == name);
     let recorded = |name: &str| device(name).map_or(0, |d| d.messages);
-    let dropped_odom = recorded("base") + 5 < emulated.base.frames_sent;
-    let dropped_scans = emulated
-        .lidars
-        .iter()
-        .any(|(name, s)| recorded(name) + 3 < s.revolutions);
-    let images = count("/camera/image_raw/compressed");
-    let images_expected = (report.seconds * CAMERA_FPS).floor() as u64;
-    let dropped_images = images + 2 < images_expected;
     let in_log = |t: &str, name: &str| count(t) == recorded(name);
     let log_complete = in_log("/odom", "base")
         && in_log("/lidar_low/scan", "lidar_low")
@@ -155,27 +188,24 @@ fn main() {
     println!("| whole process | {:.2} |", share(report.cpu_seconds));
     println!();
     println!(
-        "{:.0} s: {} messages ({} of {} revolutions + {} of {}, {} of {} base frames, {} images of {} expected), log {:.1} MiB; largest gaps: odometry {:.1} ms, scans {:.0} / {:.0} ms, images {:.1} ms; dropped: {}",
+        "{:.0} s: {} messages, log {:.1} MiB; in the {:.1} s window: {} of {} revolutions + {} of {}, {} of {} base frames, {} images of {} expected; largest gaps: odometry {:.1} ms, scans {:.0} / {:.0} ms, images {:.1} ms; dropped: {}",
         report.seconds,
         report.messages,
-        count("/lidar_low/scan"),
-        emulated.lidars[0].1.revolutions,
-        count("/lidar_high/scan"),
-        emulated.lidars[1].1.revolutions,
-        count("/odom"),
-        emulated.base.frames_sent,
-        images,
-        images_expected,
         log_bytes as f64 / (1024.0 * 1024.0),
+        t1 - t0,
+        in_window("/lidar_low/scan"),
+        lidar_sent(0),
+        in_window("/lidar_high/scan"),
+        lidar_sent(1),
+        in_window("/odom"),
+        base_sent,
+        in_window("/camera/image_raw/compressed"),
+        images_expected,
         1e3 * gap("/odom"),
         1e3 * gap("/lidar_low/scan"),
         1e3 * gap("/lidar_high/scan"),
         1e3 * gap("/camera/image_raw/compressed"),
-        if dropped_odom || dropped_scans || dropped_images {
-            "YES"
-        } else {
-            "none"
-        }
+        if dropped { "YES" } else { "none" }
     );
     println!(
         "memory: {:.1} MiB at the start, {:.1} at the end, peak {:.1}; deepest queue {} messages",
@@ -185,7 +215,8 @@ fn main() {
         "seconds": report.seconds,
         "report": report,
         "emulated": emulated,
-        "topics": stamps.iter().map(|(t, s)| (t.clone(), serde_json::json!({"count": s.0, "max_gap_s": s.2}))).collect::<serde_json::Map<_, _>>(),
+        "topics": stamps.iter().map(|(t, s)| (t.clone(), serde_json::json!({"count": s.count, "in_window": s.in_window, "max_gap_s": s.max_gap}))).collect::<serde_json::Map<_, _>>(),
+        "window_s": [t0, t1],
         "dropped": dropped,
         "log_bytes": log_bytes,
     });
@@ -193,9 +224,6 @@ fn main() {
     std::fs::write(&out, serde_json::to_string_pretty(&json).unwrap()).unwrap();
     eprintln!("report: {}", out.display());
     if !full {
-        assert!(
-            !(dropped_odom || dropped_scans || dropped_images),
-            "messages dropped in the smoke run"
-        );
+        assert!(!dropped, "messages dropped in the smoke run");
     }
 }

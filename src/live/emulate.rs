@@ -202,6 +202,18 @@ impl EmulatedWorld {
         &self.link_dir
     }
 
+    /// What the emulators have done so far, while they go on running.
+    pub fn stats(&self) -> EmulatedStats {
+        EmulatedStats {
+            base: self.base.stats(),
+            lidars: self
+                .lidars
+                .iter()
+                .map(|(n, h)| (n.clone(), h.stats()))
+                .collect(),
+        }
+    }
+
     /// Stops every emulator and removes the links.
     pub fn stop(self) -> EmulatedStats {
         let lidars = self
