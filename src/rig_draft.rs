@@ -15,7 +15,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::camera::Intrinsics;
+use crate::camera::{Intrinsics, LensModel};
 use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar2d::LidarModel;
 use crate::lidar3d::Lidar3dModel;
@@ -145,12 +145,17 @@ impl Draft {
                 t.kv(
                     "intrinsics",
                     format!(
-                        "{{ fx = {}, fy = {}, cx = {}, cy = {}, distortion = {} }}",
+                        "{{ fx = {}, fy = {}, cx = {}, cy = {}, {}distortion = {} }}",
                         float(k.fx),
                         float(k.fy),
                         float(k.cx),
                         float(k.cy),
-                        floats(&k.distortion)
+                        if k.model == LensModel::PlumbBob {
+                            String::new()
+                        } else {
+                            format!("model = \"{}\", ", k.model.ros_name())
+                        },
+                        floats(k.coefficients())
                     ),
                 );
             } else {
@@ -956,33 +961,39 @@ fn intrinsics_from_info(
         );
         return None;
     }
-    let model = info.distortion_model.as_str();
-    let mut distortion = [0.0; 5];
-    let note = match model {
-        "plumb_bob" | "" if info.d.len() <= 5 => {
-            distortion[..info.d.len()].copy_from_slice(&info.d);
+    let name = info.distortion_model.as_str();
+    let model = if name.is_empty() && info.d.len() <= 5 {
+        Some(LensModel::PlumbBob)
+    } else {
+        LensModel::from_ros_name(name)
+    };
+    let (model, coefficients, note) = match model {
+        Some(m) if info.d.len() <= m.coefficient_count() => (
+            m,
+            &info.d[..],
             format!(
                 "from {topic} (K, D, {})",
-                if model.is_empty() {
+                if name.is_empty() {
                     "no distortion model"
                 } else {
-                    model
+                    name
                 }
-            )
-        }
-        "rational_polynomial" | "plumb_bob" if info.d.len() >= 5 => {
-            distortion.copy_from_slice(&info.d[..5]);
+            ),
+        ),
+        // Some drivers write plumb_bob with trailing zeros (8 of them, as rational's).
+        Some(LensModel::PlumbBob) if info.d[5..].iter().all(|c| *c == 0.0) => (
+            LensModel::PlumbBob,
+            &info.d[..5],
             format!(
-                "from {topic}: {model} with {} coefficients, approximated by its first five (k1 k2 p1 p2 k3)",
-                info.d.len()
-            )
-        }
+                "from {topic} (K, D, plumb_bob; its zero coefficients past the fifth left out)"
+            ),
+        ),
         _ => {
             d.note(
                 table,
                 "intrinsics",
                 format!(
-                    "intrinsics left out: {topic} uses the `{model}` model ({} coefficients), not the rig's pinhole with plumb_bob",
+                    "intrinsics left out: {topic} uses the `{name}` model with {} coefficients, which the rig does not hold (plumb_bob 5, rational_polynomial 8, equidistant 4)",
                     info.d.len()
                 ),
             );
@@ -1000,13 +1011,7 @@ fn intrinsics_from_info(
             ),
         );
     }
-    Some(Intrinsics {
-        fx,
-        fy,
-        cx,
-        cy,
-        distortion,
-    })
+    Intrinsics::with_model(fx, fy, cx, cy, model, coefficients).ok()
 }
 
 #[cfg(test)]

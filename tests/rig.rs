@@ -578,7 +578,7 @@ fn rig_draft_of_a_mixed_real_robot_log() {
     assert_eq!(c.topic.as_deref(), Some("/camera/color/image_raw"));
     let k = c.intrinsics.unwrap();
     assert_eq!((k.fx, k.fy, k.cx, k.cy), (3.1, 3.2, 1.6, 1.1));
-    assert_eq!(k.distortion, [0.1, -0.2, 0.001, 0.002, 0.03]);
+    assert_eq!(k.coefficients(), &[0.1, -0.2, 0.001, 0.002, 0.03]);
     assert!(
         comments_above(&text, "camera_color", "intrinsics")
             .join(" ")

@@ -181,13 +181,13 @@ pub fn calibrate_intrinsics_with(
             reason: "a view's pose could not be recovered from its homography",
         })?;
     let (k1, k2) = radial_from_linear_fit(&k, &poses, views).unwrap_or((0.0, 0.0));
-    let intrinsics0 = Intrinsics {
-        fx: k[(0, 0)],
-        fy: k[(1, 1)],
-        cx: k[(0, 2)],
-        cy: k[(1, 2)],
-        distortion: [k1, k2, 0.0, 0.0, 0.0],
-    };
+    let intrinsics0 = Intrinsics::plumb_bob(
+        k[(0, 0)],
+        k[(1, 1)],
+        k[(0, 2)],
+        k[(1, 2)],
+        [k1, k2, 0.0, 0.0, 0.0],
+    );
     bundle_adjust(width, height, views, intrinsics0, &poses, options)
 }
 
@@ -395,13 +395,7 @@ fn intrinsics_from_params(x: &DVector<f64>, options: &IntrinsicsOptions) -> Intr
     } else {
         0.0
     };
-    Intrinsics {
-        fx: x[0],
-        fy: x[1],
-        cx: x[2],
-        cy: x[3],
-        distortion: [x[4], x[5], x[6], x[7], k3],
-    }
+    Intrinsics::plumb_bob(x[0], x[1], x[2], x[3], [x[4], x[5], x[6], x[7], k3])
 }
 
 fn view_pose(x: &DVector<f64>, offset: usize, rotation0: &UnitQuaternion<f64>) -> Pose3 {
@@ -588,13 +582,13 @@ mod tests {
         PinholeCamera::new(
             1920,
             1200,
-            Intrinsics {
-                fx: 1185.0,
-                fy: 1187.5,
-                cx: 955.3,
-                cy: 603.1,
-                distortion: [-0.12, 0.05, 0.0005, -0.0003, 0.0],
-            },
+            Intrinsics::plumb_bob(
+                1185.0,
+                1187.5,
+                955.3,
+                603.1,
+                [-0.12, 0.05, 0.0005, -0.0003, 0.0],
+            ),
         )
     }
 
@@ -697,7 +691,7 @@ mod tests {
     fn closed_form_is_exact_without_distortion() {
         // Zhang's closed form alone, on exact homographies of an undistorted camera.
         let mut cam = truth();
-        cam.intrinsics.distortion = [0.0; 5];
+        cam.intrinsics.distortion = [0.0; 8];
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let homographies: Vec<Matrix3<f64>> = (0..4)
             .map(|_| {

@@ -873,17 +873,17 @@ mod tests {
         PinholeCamera::new(
             1920,
             1200,
-            Intrinsics {
-                fx: 1185.0,
-                fy: 1187.0,
-                cx: 962.3,
-                cy: 597.8,
-                distortion: if distorted {
+            Intrinsics::plumb_bob(
+                1185.0,
+                1187.0,
+                962.3,
+                597.8,
+                if distorted {
                     [-0.12, 0.05, 0.0005, -0.0003, 0.0]
                 } else {
                     [0.0; 5]
                 },
-            },
+            ),
         )
     }
 

@@ -220,7 +220,7 @@ pub fn run_calibrate_intrinsics(
     if json {
         let mut v = serde_json::json!({
             "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
-            "distortion": k.distortion,
+            "distortion": k.coefficients(),
             "rms_px": fit.rms_px,
             "images_used": fit.views_used,
             "images_skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "why": why})).collect::<Vec<_>>(),

@@ -5,12 +5,12 @@
 //! sides of an edge, as a detector that measures coverage expects.
 
 use image::{Rgb, RgbImage};
-use nalgebra::{Point2, Vector2, Vector3};
+use nalgebra::{Point2, Vector3};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
-use crate::camera::PinholeCamera;
+use crate::camera::{LensModel, PinholeCamera};
 use crate::geometry::Pose3;
 use crate::sim::Scene;
 
@@ -41,12 +41,14 @@ impl Default for RenderOptions {
     }
 }
 
-/// Normalised (undistorted) image coordinates at every pixel corner, so that samples inside a
-/// pixel interpolate them: the distortion is smooth, and one Gauss-Newton inversion per corner
-/// instead of per sample makes rendering 16x cheaper.
+/// Viewing rays at every pixel corner, so that samples inside a pixel interpolate them: the
+/// distortion is smooth, and one inversion per corner instead of per sample makes rendering
+/// 16x cheaper. A pinhole's rays are (x, y, 1) with (x, y) its normalised coordinates (they
+/// interpolate as the coordinates do); a fisheye's are unit vectors, which reach 90 degrees
+/// from the axis and beyond.
 struct RayGrid {
     width: usize,
-    coords: Vec<Vector2<f64>>,
+    coords: Vec<Vector3<f64>>,
 }
 
 impl RayGrid {
@@ -56,17 +58,21 @@ impl RayGrid {
             .into_par_iter()
             .map(|i| {
                 let uv = Point2::new((i % w) as f64 - 0.5, (i / w) as f64 - 0.5);
-                cam.normalized_from_pixel(&uv).unwrap_or_else(|| {
-                    let k = &cam.intrinsics;
-                    Vector2::new((uv.x - k.cx) / k.fx, (uv.y - k.cy) / k.fy)
-                })
+                let k = &cam.intrinsics;
+                let pinhole = Vector3::new((uv.x - k.cx) / k.fx, (uv.y - k.cy) / k.fy, 1.0);
+                if k.model == LensModel::Equidistant {
+                    cam.ray(&uv).map_or(pinhole, |r| r.into_inner())
+                } else {
+                    cam.normalized_from_pixel(&uv)
+                        .map_or(pinhole, |n| Vector3::new(n.x, n.y, 1.0))
+                }
             })
             .collect();
         RayGrid { width: w, coords }
     }
 
-    /// Normalised coordinates at pixel position (u, v), (u + 0.5, v + 0.5) in the grid.
-    fn at(&self, u: f64, v: f64) -> Vector2<f64> {
+    /// The ray at pixel position (u, v), (u + 0.5, v + 0.5) in the grid.
+    fn at(&self, u: f64, v: f64) -> Vector3<f64> {
         let (gx, gy) = (u + 0.5, v + 0.5);
         let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
         let (fx, fy) = (gx - ix as f64, gy - iy as f64);
@@ -98,7 +104,7 @@ pub fn render(
         grid.coords
             .par_iter()
             .map(|xn| {
-                let dir = world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
+                let dir = world_from_camera.rotation * xn;
                 match scene.cast(&origin, &dir) {
                     None => (None, [0.0; 3]),
                     Some(hit) => {
@@ -142,8 +148,7 @@ pub fn render(
                                 let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
                                 let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
                                 let xn = grid.at(u as f64 + du, v as f64 + dv);
-                                let dir =
-                                    world_from_camera.rotation * Vector3::new(xn.x, xn.y, 1.0);
+                                let dir = world_from_camera.rotation * xn;
                                 let c = scene.shade(&origin, &dir);
                                 for k in 0..3 {
                                     acc[k] += c[k];

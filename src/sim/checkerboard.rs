@@ -145,13 +145,13 @@ pub fn checkerboard_camera() -> PinholeCamera {
     PinholeCamera::new(
         1920,
         1200,
-        Intrinsics {
-            fx: 1185.0,
-            fy: 1185.0,
-            cx: 962.3,
-            cy: 597.8,
-            distortion: [-0.12, 0.05, 0.0005, -0.0003, 0.0],
-        },
+        Intrinsics::plumb_bob(
+            1185.0,
+            1185.0,
+            962.3,
+            597.8,
+            [-0.12, 0.05, 0.0005, -0.0003, 0.0],
+        ),
     )
 }
 

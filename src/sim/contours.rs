@@ -222,13 +222,13 @@ pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
     let cam = PinholeCamera::new(
         SIZE,
         SIZE,
-        Intrinsics {
+        Intrinsics::plumb_bob(
             fx,
-            fy: fx,
-            cx: SIZE as f64 / 2.0 - 0.5,
-            cy: SIZE as f64 / 2.0 - 0.5,
-            distortion: [0.0; 5],
-        },
+            fx,
+            SIZE as f64 / 2.0 - 0.5,
+            SIZE as f64 / 2.0 - 0.5,
+            [0.0; 5],
+        ),
     );
     // Optical frame: z forward (+x world), x right (-y), y down (-z), then yaw, pitch, roll.
     let optical = UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(
