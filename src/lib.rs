@@ -19,6 +19,7 @@
 
 pub mod calib;
 pub mod camera;
+pub mod camera_info;
 pub mod checked;
 pub mod checkerboard;
 pub mod compare;

@@ -11,7 +11,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::values::{
-    MAX_FPS, MAX_RUN_SECONDS, MAX_SIM_SECONDS, board_size, count_in, number_in, positive_up_to,
+    MAX_FPS, MAX_RUN_SECONDS, MAX_SIM_SECONDS, board_size, count_in, lens_model, number_in,
+    positive_up_to,
 };
 
 /// Most board poses of a simulated or demo session.
@@ -154,6 +155,10 @@ enum SimCommand {
         /// Two hands holding the board by its edges.
         #[arg(long)]
         hands: bool,
+        /// The camera's lens: plumb_bob (default), rational_polynomial or equidistant (a
+        /// fisheye about 150 degrees across).
+        #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
+        camera_model: lidarcam::camera::LensModel,
     },
     /// A single checkerboard shot for 3D LiDAR to camera calibration: DIR/cloud.pcd,
     /// DIR/image.png, DIR/rig.toml (extrinsic unknown), DIR/truth.toml, DIR/intensity.png.
@@ -290,6 +295,14 @@ enum CalibrateCommand {
         /// Square size, metres (at most 10).
         #[arg(long, default_value_t = 0.05, value_parser = positive_up_to(10.0))]
         square: f64,
+        /// The lens model to fit: plumb_bob (k1 k2 p1 p2, as OpenCV's default),
+        /// rational_polynomial (8 coefficients) or equidistant (fisheye k1-k4).
+        #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
+        model: lidarcam::camera::LensModel,
+        /// The ROS camera_info YAML to write (default: camera_info.yaml beside the first
+        /// image used).
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -374,6 +387,7 @@ fn run() -> Result<()> {
                     glare,
                     jpeg_quality,
                     hands,
+                    camera_model,
                 },
         } => cli::checkerboard::run_sim_intrinsics(
             views,
@@ -384,6 +398,7 @@ fn run() -> Result<()> {
                 jpeg_quality,
                 hands,
             },
+            camera_model,
         )?,
         Command::Calibrate {
             what:
@@ -411,9 +426,11 @@ fn run() -> Result<()> {
                     images,
                     board,
                     square,
+                    model,
+                    out,
                     json,
                 },
-        } => cli::checkerboard::run_calibrate_intrinsics(images, board, square, json)?,
+        } => cli::checkerboard::run_calibrate_intrinsics(images, board, square, model, out, json)?,
         Command::Demo {
             out,
             seed,

@@ -53,6 +53,13 @@ pub enum RigError {
          is it a rig file?"
     )]
     NoSensors { path: PathBuf },
+    #[error("rig file {path}, camera `{camera}`: intrinsics_file {file}: {reason}")]
+    IntrinsicsFile {
+        path: PathBuf,
+        camera: String,
+        file: PathBuf,
+        reason: String,
+    },
     #[error("cannot write rig file {path}")]
     Write {
         path: PathBuf,
@@ -211,6 +218,12 @@ pub struct CameraSpec {
     /// Intrinsics, if known. Without them only homographies can be calibrated.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intrinsics: Option<Intrinsics>,
+    /// Or the intrinsics from a file, relative to the rig's folder: a ROS camera_info YAML
+    /// (as camera_calibration and `lidarcam calibrate intrinsics` write it) or a Kalibr
+    /// camchain YAML. [`Rig::load`] reads it into `intrinsics` (and clears this, so a rig
+    /// saved from it stands alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intrinsics_file: Option<PathBuf>,
     /// Pose of the camera's optical frame on the base (nominal).
     pub base_from_camera: PoseRecord,
     /// Where frames come from when recording: a folder of PNG or JPEG images (played in name
@@ -472,7 +485,8 @@ impl Rig {
                 ),
             ),
         })?;
-        let rig = Self::from_toml_str(&src, path)?;
+        let mut rig = Self::from_toml_str(&src, path)?;
+        rig.read_intrinsics_files(&src, path)?;
         if rig.lidars.is_empty()
             && rig.cameras.is_empty()
             && rig.lidar3d.is_none()
@@ -481,6 +495,60 @@ impl Rig {
             return Err(RigError::NoSensors { path: path.into() });
         }
         Ok(rig)
+    }
+
+    /// Reads each camera's `intrinsics_file` (relative to the rig's folder) into its
+    /// `intrinsics`.
+    fn read_intrinsics_files(&mut self, src: &str, path: &Path) -> Result<(), RigError> {
+        for (i, cam) in self.cameras.iter_mut().enumerate() {
+            let Some(file) = cam.intrinsics_file.take() else {
+                continue;
+            };
+            if cam.intrinsics.is_some() {
+                return Err(RigError::Invalid {
+                    path: path.into(),
+                    key: "intrinsics_file".into(),
+                    line: line_of_key(src, "intrinsics_file", i),
+                    reason: format!(
+                        "camera `{}` has both `intrinsics` and `intrinsics_file`: give one",
+                        cam.name
+                    ),
+                });
+            }
+            let full = match path.parent() {
+                Some(dir) if file.is_relative() => dir.join(&file),
+                _ => file.clone(),
+            };
+            let err = |reason: String| RigError::IntrinsicsFile {
+                path: path.into(),
+                camera: cam.name.clone(),
+                file: full.clone(),
+                reason,
+            };
+            // Bounded as the rig is: a calibration file is a few hundred bytes.
+            let bytes = crate::input::read_bounded(&full, 1 << 20)
+                .map_err(|e| err(format!("cannot read it: {e}")))?;
+            let text = String::from_utf8(bytes)
+                .map_err(|_| err("not UTF-8 text: a YAML file is expected".into()))?;
+            let topics = cam.topics();
+            let calibration = crate::camera_info::parse_calibration_yaml(
+                &text,
+                &[topics.raw.as_str(), topics.compressed.as_str()],
+            )
+            .map_err(err)?;
+            if (calibration.width, calibration.height) != (cam.width, cam.height) {
+                return Err(err(format!(
+                    "it is for {} x {} images ({}), the rig's camera is {} x {}",
+                    calibration.width,
+                    calibration.height,
+                    calibration.format,
+                    cam.width,
+                    cam.height
+                )));
+            }
+            cam.intrinsics = Some(calibration.intrinsics);
+        }
+        Ok(())
     }
 
     /// Writes the rig as TOML, with a header comment.

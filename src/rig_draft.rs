@@ -799,6 +799,7 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
             width,
             height,
             intrinsics,
+            intrinsics_file: None,
             base_from_camera,
             source: None,
             fps: None,

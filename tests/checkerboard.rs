@@ -303,6 +303,94 @@ fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
     assert_eq!(v["images_used"], 10);
     assert_eq!(v["distortion"].as_array().unwrap().len(), 5);
     assert!(v["rms_px"].as_f64().unwrap() < 0.3);
+    // The camera_info YAML beside the images holds what the JSON says.
+    assert_eq!(v["model"], "plumb_bob");
+    let yaml = std::fs::read_to_string(dir.join("images/camera_info.yaml")).unwrap();
+    assert_eq!(
+        v["camera_info"],
+        dir.join("images/camera_info.yaml").display().to_string()
+    );
+    assert!(yaml.contains("distortion_model: plumb_bob"), "{yaml}");
+    assert!(
+        yaml.contains(&format!(
+            "data: [{:.9}, 0.000000000, {:.9}",
+            v["fx"].as_f64().unwrap(),
+            v["cx"].as_f64().unwrap()
+        )),
+        "{yaml}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A fisheye (equidistant, about 150 degrees across) rendered through its own lens, detected
+/// and calibrated with `--model equidistant`: the focal length within 0.1% and the corners
+/// fitted to their noise; the same views fitted with plumb_bob are visibly worse (the
+/// polynomial cannot bend as the fisheye does).
+#[test]
+fn fisheye_views_calibrate_with_the_equidistant_model() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let dir = std::env::temp_dir().join(format!("lidarcam-intr-fisheye-{}", std::process::id()));
+    let (ok, _, err) = lidarcam(&[
+        "sim",
+        "intrinsics",
+        "--views",
+        "10",
+        "--seed",
+        "5",
+        "--camera-model",
+        "equidistant",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let truth: lidarcam::sim::checkerboard::IntrinsicsTruth =
+        toml::from_str(&std::fs::read_to_string(dir.join("truth.toml")).unwrap()).unwrap();
+    assert_eq!(
+        truth.intrinsics.model,
+        lidarcam::camera::LensModel::Equidistant
+    );
+    let images: Vec<String> = (0..10)
+        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
+        .collect();
+    let fit = |model: &str| {
+        let yaml = dir.join(format!("{model}.yaml"));
+        let mut args = vec![
+            "calibrate",
+            "intrinsics",
+            "--model",
+            model,
+            "--out",
+            yaml.to_str().unwrap(),
+            "--json",
+            "--images",
+        ];
+        args.extend(images.iter().map(String::as_str));
+        let (ok, out, err) = lidarcam(&args);
+        assert!(ok, "{model}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        (v, std::fs::read_to_string(&yaml).unwrap())
+    };
+    let (fish, yaml) = fit("equidistant");
+    assert_eq!(fish["images_used"], 10, "{fish}");
+    assert_eq!(fish["model"], "equidistant");
+    assert_eq!(fish["distortion"].as_array().unwrap().len(), 4);
+    assert!(yaml.contains("distortion_model: equidistant"), "{yaml}");
+    let t = truth.intrinsics;
+    for (key, t) in [("fx", t.fx), ("fy", t.fy)] {
+        let e = fish[key].as_f64().unwrap();
+        assert!((e - t).abs() / t < 0.001, "{key} {e:.3} vs {t:.3}");
+    }
+    let pp = (fish["cx"].as_f64().unwrap() - t.cx).hypot(fish["cy"].as_f64().unwrap() - t.cy);
+    assert!(pp < 1.0, "principal point {pp:.2} px off");
+    let rms = fish["rms_px"].as_f64().unwrap();
+    assert!(rms < 0.1, "{fish}");
+    let (pinhole, _) = fit("plumb_bob");
+    let pinhole_rms = pinhole["rms_px"].as_f64().unwrap();
+    assert!(
+        pinhole_rms > 5.0 * rms,
+        "plumb_bob {pinhole_rms} vs equidistant {rms}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// OpenCV's own sample photos (`tests/fixtures/opencv`, 640x480 JPEGs decoded to PNG: a
@@ -327,6 +415,8 @@ fn opencv_sample_photos_calibrate_like_opencv() {
     // A fact about the fixture, measured with the script: OpenCV accepts all 13 views.
     assert_eq!(reference["views_used"], 13);
     assert_eq!(images.len(), 13);
+    // The YAML goes to a temporary folder, not beside the committed photos.
+    let yaml = std::env::temp_dir().join(format!("lidarcam-opencv-{}.yaml", std::process::id()));
     let mut args = vec![
         "calibrate",
         "intrinsics",
@@ -334,6 +424,8 @@ fn opencv_sample_photos_calibrate_like_opencv() {
         "9x6",
         "--square",
         "0.025",
+        "--out",
+        yaml.to_str().unwrap(),
         "--json",
         "--images",
     ];

@@ -610,3 +610,106 @@ fn rig_draft_of_a_mixed_real_robot_log() {
         Err(lidarcam::rig_draft::DraftError::Exists { .. })
     ));
 }
+
+/// The default rig with its camera's `[camera.intrinsics]` table replaced by `replacement`
+/// (lines placed where the table was, inside `[[camera]]`).
+fn rig_with_camera_lines(replacement: &str) -> String {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/kobuki-two-rplidar.toml"),
+    )
+    .unwrap();
+    let start = text.find("[camera.intrinsics]").unwrap();
+    let end = text[start..]
+        .find("distortion = ")
+        .map(|i| start + i + text[start + i..].find('\n').unwrap() + 1)
+        .unwrap();
+    format!("{}{replacement}\n{}", &text[..start], &text[end..])
+}
+
+/// `intrinsics_file`: a ROS camera_info YAML (as `calibrate intrinsics` writes it) or a
+/// Kalibr camchain, relative to the rig's folder, read into the camera's intrinsics; a rig
+/// saved from it stands alone; a file for another image size, a missing file, or both ways
+/// at once are errors naming the rig, the camera and the file.
+#[test]
+fn a_rig_takes_its_intrinsics_from_a_camera_info_or_kalibr_file() {
+    use lidarcam::camera::{Intrinsics, LensModel, PinholeCamera};
+    let dir = tempdir("rig-intrinsics-file");
+    let fisheye = Intrinsics::with_model(
+        300.0,
+        301.0,
+        319.5,
+        239.5,
+        LensModel::Equidistant,
+        &[0.01, -0.002, 0.0005, -0.0001],
+    )
+    .unwrap();
+    std::fs::create_dir_all(dir.join("calib")).unwrap();
+    std::fs::write(
+        dir.join("calib/camera.yaml"),
+        PinholeCamera::new(640, 480, fisheye).camera_info_yaml("camera"),
+    )
+    .unwrap();
+    let rig_path = dir.join("rig.toml");
+    std::fs::write(
+        &rig_path,
+        rig_with_camera_lines("intrinsics_file = \"calib/camera.yaml\""),
+    )
+    .unwrap();
+    let rig = Rig::load(&rig_path).unwrap();
+    assert_eq!(rig.cameras[0].intrinsics, Some(fisheye));
+    assert_eq!(rig.cameras[0].intrinsics_file, None);
+    // Saved, it holds the intrinsics themselves and reads back the same.
+    let saved = dir.join("saved.toml");
+    rig.save(&saved, "saved").unwrap();
+    let text = std::fs::read_to_string(&saved).unwrap();
+    assert!(
+        text.contains("model = \"equidistant\"") && !text.contains("intrinsics_file"),
+        "{text}"
+    );
+    assert_eq!(Rig::load(&saved).unwrap().cameras[0].intrinsics, Some(fisheye));
+
+    // Kalibr: the camera whose rostopic is the rig camera's.
+    std::fs::write(
+        dir.join("camchain.yaml"),
+        "cam0:\n  camera_model: pinhole\n  distortion_model: radtan\n  \
+         distortion_coeffs: [-0.28, 0.07, 0.0002, 1.8e-05]\n  intrinsics: [458.6, 457.3, 320.1, \
+         240.2]\n  resolution: [640, 480]\n  rostopic: /camera/image_raw\n\
+         cam1:\n  camera_model: pinhole\n  distortion_model: equidistant\n  \
+         distortion_coeffs: [0.1, 0.0, 0.0, 0.0]\n  intrinsics: [300, 300, 320, 240]\n  \
+         resolution: [640, 480]\n  rostopic: /other/image_raw\n",
+    )
+    .unwrap();
+    std::fs::write(
+        &rig_path,
+        rig_with_camera_lines("intrinsics_file = \"camchain.yaml\""),
+    )
+    .unwrap();
+    let k = Rig::load(&rig_path).unwrap().cameras[0].intrinsics.unwrap();
+    assert_eq!((k.fx, k.cy, k.model), (458.6, 240.2, LensModel::PlumbBob));
+    assert_eq!(k.coefficients(), &[-0.28, 0.07, 0.0002, 1.8e-05, 0.0]);
+
+    let refused = |lines: &str| {
+        std::fs::write(&rig_path, rig_with_camera_lines(lines)).unwrap();
+        Rig::load(&rig_path).unwrap_err().to_string()
+    };
+    let e = refused("intrinsics_file = \"missing.yaml\"");
+    assert!(
+        e.contains("rig.toml") && e.contains("camera `camera`") && e.contains("missing.yaml"),
+        "{e}"
+    );
+    std::fs::write(
+        dir.join("small.yaml"),
+        PinholeCamera::new(320, 240, fisheye).camera_info_yaml("camera"),
+    )
+    .unwrap();
+    let e = refused("intrinsics_file = \"small.yaml\"");
+    assert!(
+        e.contains("small.yaml") && e.contains("320 x 240") && e.contains("640 x 480"),
+        "{e}"
+    );
+    let e = refused(
+        "intrinsics_file = \"calib/camera.yaml\"\nintrinsics = { fx = 1, fy = 1, cx = 1, cy = 1 }",
+    );
+    assert!(e.contains("both `intrinsics` and `intrinsics_file`"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

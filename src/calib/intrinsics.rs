@@ -1,19 +1,22 @@
 //! Camera intrinsics from several views of a planar board: Zhang's method with distortion.
 //!
-//! For: estimating `fx, fy, cx, cy` and the Brown-Conrady coefficients `k1 k2 p1 p2 [k3]` of
-//! [`crate::camera::Intrinsics`] from detected board corners in several images, following
-//! Z. Zhang, "A Flexible New Technique for Camera Calibration", IEEE TPAMI 22(11), 2000:
+//! For: estimating `fx, fy, cx, cy` and the lens coefficients of [`crate::camera::Intrinsics`]
+//! (plumb_bob `k1 k2 p1 p2 [k3]`, rational_polynomial's eight, equidistant's `k1..k4`) from
+//! detected board corners in several images, following Z. Zhang, "A Flexible New Technique
+//! for Camera Calibration", IEEE TPAMI 22(11), 2000:
 //!
 //! 1. one homography per view, board plane to pixels (normalised DLT, then LM on pixels);
 //! 2. the closed form for `B = K^-T K^-1` from the homographies (Zhang section 3.1), with the
 //!    skew fixed at zero (so `B12 = 0`), on pixels pre-scaled by the image size for conditioning;
 //! 3. per-view `camera_from_board` from `K^-1 H`, projected onto the nearest rotation;
-//! 4. the linear least-squares `k1, k2` of Zhang section 3.3;
+//! 4. the linear least-squares `k1, k2` of Zhang section 3.3 (the pinhole models; a fisheye
+//!    starts from its model with no coefficients, as `cv::fisheye::calibrate` does);
 //! 5. Levenberg-Marquardt over all intrinsics and every view's pose on the distorted pixel
-//!    error, with the distortion model exactly as [`PinholeCamera::distort_normalized`].
+//!    error, with the lens model exactly as [`PinholeCamera::distort_normalized`].
 //!
 //! Not for: detecting corners, rejecting outlier corners (every correspondence is trusted), or
-//! fisheye lenses beyond what five Brown-Conrady terms describe. Skew is always zero.
+//! boards seen at 90 degrees or more from the axis (the closed form starts from a pinhole).
+//! Skew is always zero.
 //!
 //! # Conventions
 //!
@@ -47,7 +50,7 @@ use nalgebra::{
 
 use crate::calib::homography::{self, HomographyError};
 use crate::calib::lm;
-use crate::camera::{Intrinsics, PinholeCamera};
+use crate::camera::{Intrinsics, LensModel, MAX_COEFFICIENTS, PinholeCamera};
 use crate::geometry::{Pose3, nearest_rotation, rms};
 
 /// One image of the board.
@@ -62,8 +65,11 @@ pub struct IntrinsicsView {
 /// Settings of [`calibrate_intrinsics_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct IntrinsicsOptions {
-    /// Estimate the sixth-order radial term k3. Default: `false` (k3 fixed at 0; see the module
-    /// documentation for why).
+    /// The lens model to fit (default plumb_bob).
+    pub model: LensModel,
+    /// plumb_bob only: estimate the sixth-order radial term k3. Default: `false` (k3 fixed at
+    /// 0; see the module documentation for why). The other models fit all their coefficients,
+    /// as OpenCV's `CALIB_RATIONAL_MODEL` and `cv::fisheye::calibrate` do.
     pub estimate_k3: bool,
 }
 
@@ -133,8 +139,16 @@ pub const MIN_VIEWS: usize = 3;
 /// The fewest corners per view: a homography needs four.
 pub const MIN_POINTS_PER_VIEW: usize = 4;
 
-/// Parameters before the per-view poses: fx fy cx cy k1 k2 p1 p2, then k3 when estimated.
-const K3_INDEX: usize = 8;
+/// The slots of [`Intrinsics::distortion`] the fit estimates (the others stay 0): plumb_bob
+/// k1 k2 p1 p2 (and k3 when asked), every coefficient of the other models. In the LM vector
+/// they follow fx fy cx cy, in this order.
+fn free_coefficients(options: &IntrinsicsOptions) -> Vec<usize> {
+    match options.model {
+        LensModel::PlumbBob if options.estimate_k3 => vec![0, 1, 2, 3, 4],
+        LensModel::PlumbBob => vec![0, 1, 2, 3],
+        m => (0..m.coefficient_count()).collect(),
+    }
+}
 
 /// Calibrates with the default options (k3 fixed at 0). See [`calibrate_intrinsics_with`].
 pub fn calibrate_intrinsics(
@@ -180,14 +194,25 @@ pub fn calibrate_intrinsics_with(
         .ok_or(IntrinsicsError::Degenerate {
             reason: "a view's pose could not be recovered from its homography",
         })?;
-    let (k1, k2) = radial_from_linear_fit(&k, &poses, views).unwrap_or((0.0, 0.0));
-    let intrinsics0 = Intrinsics::plumb_bob(
+    // Zhang's k1 k2 are the pinhole models' radial terms; a fisheye starts from its own
+    // model with no coefficients (theta_d = theta), as cv::fisheye::calibrate does.
+    let (k1, k2) = match options.model {
+        LensModel::Equidistant => (0.0, 0.0),
+        _ => radial_from_linear_fit(&k, &poses, views).unwrap_or((0.0, 0.0)),
+    };
+    let mut intrinsics0 = Intrinsics::with_model(
         k[(0, 0)],
         k[(1, 1)],
         k[(0, 2)],
         k[(1, 2)],
-        [k1, k2, 0.0, 0.0, 0.0],
-    );
+        options.model,
+        &[],
+    )
+    .map_err(|_| IntrinsicsError::Degenerate {
+        reason: "the closed form gave a focal length that is not positive",
+    })?;
+    intrinsics0.distortion[0] = k1;
+    intrinsics0.distortion[1] = k2;
     bundle_adjust(width, height, views, intrinsics0, &poses, options)
 }
 
@@ -386,16 +411,22 @@ fn radial_from_linear_fit(
 
 /// Number of intrinsic parameters in the LM vector.
 fn intrinsic_count(options: &IntrinsicsOptions) -> usize {
-    if options.estimate_k3 { 9 } else { 8 }
+    4 + free_coefficients(options).len()
 }
 
 fn intrinsics_from_params(x: &DVector<f64>, options: &IntrinsicsOptions) -> Intrinsics {
-    let k3 = if options.estimate_k3 {
-        x[K3_INDEX]
-    } else {
-        0.0
-    };
-    Intrinsics::plumb_bob(x[0], x[1], x[2], x[3], [x[4], x[5], x[6], x[7], k3])
+    let mut distortion = [0.0; MAX_COEFFICIENTS];
+    for (k, slot) in free_coefficients(options).into_iter().enumerate() {
+        distortion[slot] = x[4 + k];
+    }
+    Intrinsics {
+        fx: x[0],
+        fy: x[1],
+        cx: x[2],
+        cy: x[3],
+        model: options.model,
+        distortion,
+    }
 }
 
 fn view_pose(x: &DVector<f64>, offset: usize, rotation0: &UnitQuaternion<f64>) -> Pose3 {
@@ -428,14 +459,12 @@ fn bundle_adjust(
         intrinsics0.fy,
         intrinsics0.cx,
         intrinsics0.cy,
-        intrinsics0.distortion[0],
-        intrinsics0.distortion[1],
-        0.0,
-        0.0,
     ];
-    if options.estimate_k3 {
-        x0.push(0.0);
-    }
+    x0.extend(
+        free_coefficients(options)
+            .into_iter()
+            .map(|slot| intrinsics0.distortion[slot]),
+    );
     for pose in poses0 {
         let t = pose.translation.vector;
         x0.extend([0.0, 0.0, 0.0, t.x, t.y, t.z]);
@@ -660,12 +689,22 @@ mod tests {
         distance_m: (f64, f64),
         tilt_deg: (f64, f64),
     ) -> (Vec<Pose3>, Vec<IntrinsicsView>) {
+        make_views_of(&truth(), seed, count, sigma_px, distance_m, tilt_deg)
+    }
+
+    fn make_views_of(
+        cam: &PinholeCamera,
+        seed: u64,
+        count: usize,
+        sigma_px: f64,
+        distance_m: (f64, f64),
+        tilt_deg: (f64, f64),
+    ) -> (Vec<Pose3>, Vec<IntrinsicsView>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let cam = truth();
         let noise = Normal::new(0.0, sigma_px.max(1e-300)).unwrap();
         (0..count)
             .map(|_| {
-                let (pose, pixels) = random_view_in(&mut rng, &cam, distance_m, tilt_deg);
+                let (pose, pixels) = random_view_in(&mut rng, cam, distance_m, tilt_deg);
                 let pixels = pixels
                     .iter()
                     .map(|p| {
@@ -685,6 +724,83 @@ mod tests {
                 )
             })
             .unzip()
+    }
+
+    /// A 1920x1200 fisheye (about 150 degrees across) and a rational-polynomial lens.
+    fn truth_of(model: LensModel) -> PinholeCamera {
+        let (f, d): (f64, &[f64]) = match model {
+            LensModel::PlumbBob => return truth(),
+            LensModel::RationalPolynomial => (
+                1185.0,
+                &[-0.35, 0.12, 0.0005, -0.0003, -0.01, -0.2, 0.05, 0.002],
+            ),
+            LensModel::Equidistant => (640.0, &[-0.013, 0.0031, -0.0012, 0.0002]),
+        };
+        PinholeCamera::new(
+            1920,
+            1200,
+            Intrinsics::with_model(f, f * 1.002, 955.3, 603.1, model, d).unwrap(),
+        )
+    }
+
+    #[test]
+    fn every_lens_model_is_recovered_from_its_own_views() {
+        // 20 close, tilted views with 0.1 px of corner noise, over three seeds: the focal
+        // length within 0.1% (the issue's target), the principal point within 2 px, and the
+        // corners fitted to their noise (0.1 px a axis is an RMS distance of 0.141 px, less
+        // the fitted parameters' share: a wrong model leaves more).
+        for model in [
+            LensModel::PlumbBob,
+            LensModel::RationalPolynomial,
+            LensModel::Equidistant,
+        ] {
+            let cam = truth_of(model);
+            for seed in 1..=3 {
+                let (_, views) = make_views_of(&cam, seed, 20, 0.1, (0.5, 1.2), (25.0, 45.0));
+                let options = IntrinsicsOptions {
+                    model,
+                    ..IntrinsicsOptions::default()
+                };
+                let fit = calibrate_intrinsics_with(1920, 1200, &views, &options)
+                    .unwrap_or_else(|e| panic!("{model:?} seed {seed}: {e}"));
+                let (e, t) = (&fit.intrinsics, &cam.intrinsics);
+                assert_eq!(e.model, model);
+                let focal = ((e.fx - t.fx) / t.fx)
+                    .abs()
+                    .max(((e.fy - t.fy) / t.fy).abs());
+                let pp = (e.cx - t.cx).hypot(e.cy - t.cy);
+                assert!(
+                    focal < 1e-3 && pp < 2.0 && fit.rms_px < 0.15,
+                    "{model:?} seed {seed}: fx {:.3} vs {:.3} ({:.4}%), principal point {pp:.2} px, \
+                     rms {:.3} px",
+                    e.fx,
+                    t.fx,
+                    100.0 * focal,
+                    fit.rms_px
+                );
+            }
+        }
+        // Fitting a fisheye's views with plumb_bob leaves twice the noise (0.28 against 0.14 px).
+        let cam = truth_of(LensModel::Equidistant);
+        let (_, views) = make_views_of(&cam, 1, 20, 0.1, (0.5, 1.2), (25.0, 45.0));
+        let own = calibrate_intrinsics_with(
+            1920,
+            1200,
+            &views,
+            &IntrinsicsOptions {
+                model: LensModel::Equidistant,
+                ..IntrinsicsOptions::default()
+            },
+        )
+        .unwrap();
+        if let Ok(pinhole) = calibrate_intrinsics(1920, 1200, &views) {
+            assert!(
+                pinhole.rms_px > 1.5 * own.rms_px,
+                "{} vs {}",
+                pinhole.rms_px,
+                own.rms_px
+            );
+        }
     }
 
     #[test]
@@ -890,7 +1006,10 @@ mod tests {
 
     #[test]
     fn k3_can_be_estimated() {
-        let options = IntrinsicsOptions { estimate_k3: true };
+        let options = IntrinsicsOptions {
+            estimate_k3: true,
+            ..IntrinsicsOptions::default()
+        };
         let (_, views) = make_views(16, 10, 0.0);
         let fit = calibrate_intrinsics_with(1920, 1200, &views, &options).unwrap();
         let (t, e) = (truth().intrinsics, fit.intrinsics);

@@ -4,12 +4,12 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Result, anyhow};
+use anyhow::{Context, Result, anyhow};
 use lidarcam::calib::checkerboard::{
     CheckerboardOptions, GrayF32, LidarCorners, analyse_shot, colour_cloud, solve,
 };
-use lidarcam::calib::intrinsics::{IntrinsicsView, calibrate_intrinsics};
-use lidarcam::camera::PinholeCamera;
+use lidarcam::calib::intrinsics::{IntrinsicsOptions, IntrinsicsView, calibrate_intrinsics_with};
+use lidarcam::camera::{LensModel, PinholeCamera};
 use lidarcam::checkerboard::{BoardSpec, DetectOptions, detect_checkerboard, gray_f32};
 use lidarcam::geometry::{PoseRecord, rotation_error_deg};
 use lidarcam::lidar3d::Lidar3dModel;
@@ -65,10 +65,11 @@ pub fn run_sim_intrinsics(
     seed: u64,
     out: PathBuf,
     photo: lidarcam::sim::checkerboard::PhotoOptions,
+    lens: LensModel,
 ) -> Result<()> {
     let start = Instant::now();
     let (images, truth) =
-        lidarcam::sim::checkerboard::simulate_intrinsics_views_with(views, seed, &photo)
+        lidarcam::sim::checkerboard::simulate_intrinsics_views_with(views, seed, &photo, lens)
             .map_err(|e| anyhow!(e))?;
     lidarcam::sim::checkerboard::write_intrinsics_views(&images, &truth, &out)
         .map_err(|e| anyhow!(e))?;
@@ -99,6 +100,8 @@ pub fn run_calibrate_intrinsics(
     images: Vec<PathBuf>,
     board: (usize, usize),
     square: f64,
+    model: LensModel,
+    out: Option<PathBuf>,
     json: bool,
 ) -> Result<()> {
     let start = Instant::now();
@@ -112,6 +115,14 @@ pub fn run_calibrate_intrinsics(
         inner_rows: board.1,
         square_m: square,
     };
+    // Before any work: the YAML to write may not be an image.
+    if let Some(out) = &out {
+        let inputs: Vec<&std::path::Path> = images.iter().map(PathBuf::as_path).collect();
+        lidarcam::output_file::refuse_overlap(
+            &inputs,
+            &[lidarcam::output_file::Output::File(out)],
+        )?;
+    }
     let mut size = None;
     let mut views = Vec::new();
     let mut used = Vec::new();
@@ -198,7 +209,11 @@ pub fn run_calibrate_intrinsics(
         )
     })?;
     // Zhang's method needs three views (see `calibrate_intrinsics`).
-    let fit = calibrate_intrinsics(w, h, &views).map_err(|e| {
+    let options = IntrinsicsOptions {
+        model,
+        ..IntrinsicsOptions::default()
+    };
+    let fit = calibrate_intrinsics_with(w, h, &views, &options).map_err(|e| {
         anyhow!(
             "{e} ({} of {} images had a usable board; at least 3 are needed){}",
             views.len(),
@@ -207,6 +222,15 @@ pub fn run_calibrate_intrinsics(
         )
     })?;
     let k = fit.intrinsics;
+    let camera_info = out.unwrap_or_else(|| {
+        used[0]
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join("camera_info.yaml")
+    });
+    let yaml = PinholeCamera::new(w, h, k).camera_info_yaml("camera");
+    lidarcam::output_file::write_atomic(&camera_info, yaml)
+        .with_context(|| format!("writing {}", camera_info.display()))?;
     // With a simulated set (truth.toml beside the images folder), report the errors.
     let truth = images
         .first()
@@ -220,7 +244,9 @@ pub fn run_calibrate_intrinsics(
     if json {
         let mut v = serde_json::json!({
             "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+            "model": k.model.ros_name(),
             "distortion": k.coefficients(),
+            "camera_info": camera_info,
             "rms_px": fit.rms_px,
             "images_used": fit.views_used,
             "images_skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "why": why})).collect::<Vec<_>>(),
@@ -235,10 +261,16 @@ pub fn run_calibrate_intrinsics(
             v["principal_point_error_px"] = (k.cx - t.intrinsics.cx)
                 .hypot(k.cy - t.intrinsics.cy)
                 .into();
-            let d: Vec<f64> = (0..5)
-                .map(|i| k.distortion[i] - t.intrinsics.distortion[i])
-                .collect();
-            v["distortion_error"] = d.into();
+            // Coefficients compare only within one model.
+            if k.model == t.intrinsics.model {
+                let d: Vec<f64> = k
+                    .coefficients()
+                    .iter()
+                    .zip(t.intrinsics.coefficients())
+                    .map(|(e, t)| e - t)
+                    .collect();
+                v["distortion_error"] = d.into();
+            }
             if let Some((rms, max)) = corner_errors(t, w, h, &used, &views) {
                 v["corner_error_rms_px"] = rms.into();
                 v["corner_error_max_px"] = max.into();
@@ -257,18 +289,26 @@ pub fn run_calibrate_intrinsics(
             "  fx {:.3}  fy {:.3}  cx {:.3}  cy {:.3}",
             k.fx, k.fy, k.cx, k.cy
         );
+        let coefficients: Vec<String> = k
+            .model
+            .coefficient_names()
+            .iter()
+            .zip(k.coefficients())
+            .map(|(n, c)| format!("{n} {c:.6}"))
+            .collect();
         println!(
-            "  distortion k1 {:.5} k2 {:.5} p1 {:.6} p2 {:.6} k3 {:.5}",
-            k.distortion[0], k.distortion[1], k.distortion[2], k.distortion[3], k.distortion[4]
+            "  {} distortion {}",
+            k.model.ros_name(),
+            coefficients.join(" ")
         );
         println!("  reprojection RMS {:.3} px; {seconds:.2} s", fit.rms_px);
+        println!("  camera_info: {}", camera_info.display());
         if let Some(t) = &truth {
             println!(
-                "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px  k1 {:+.5}",
+                "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px",
                 100.0 * (k.fx - t.intrinsics.fx) / t.intrinsics.fx,
                 100.0 * (k.fy - t.intrinsics.fy) / t.intrinsics.fy,
                 (k.cx - t.intrinsics.cx).hypot(k.cy - t.intrinsics.cy),
-                k.distortion[0] - t.intrinsics.distortion[0]
             );
             if let Some((rms, max)) = corner_errors(t, w, h, &used, &views) {
                 println!("  corners against the truth: RMS {rms:.3} px, max {max:.3} px");

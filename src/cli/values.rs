@@ -184,3 +184,12 @@ mod tests {
         }
     }
 }
+
+/// `--model`: a lens model by its ROS name (`fisheye` is equidistant).
+pub fn lens_model(s: &str) -> Result<lidarcam::camera::LensModel, String> {
+    lidarcam::camera::LensModel::from_ros_name(s).ok_or_else(|| {
+        format!(
+            "`{s}` is not a lens model: plumb_bob, rational_polynomial or equidistant (fisheye)"
+        )
+    })
+}

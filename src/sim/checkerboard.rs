@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{Intrinsics, PinholeCamera};
+use crate::camera::{Intrinsics, LensModel, PinholeCamera};
 use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar3d::{Lidar3dModel, SphericalProjection};
 use crate::pointcloud::PointCloud;
@@ -153,6 +153,26 @@ pub fn checkerboard_camera() -> PinholeCamera {
             [-0.12, 0.05, 0.0005, -0.0003, 0.0],
         ),
     )
+}
+
+/// A 1920x1200 camera of each lens model: plumb_bob is [`checkerboard_camera`]; the
+/// rational-polynomial lens has the same K and a stronger barrel; the equidistant one is a
+/// fisheye about 150 degrees across the diagonal (f 640 px, Kannala-Brandt coefficients of
+/// the size calibrated wide-angle lenses show).
+pub fn checkerboard_camera_with(lens: LensModel) -> PinholeCamera {
+    let cam = checkerboard_camera();
+    let i = &cam.intrinsics;
+    let (f, d): (f64, &[f64]) = match lens {
+        LensModel::PlumbBob => return cam,
+        LensModel::RationalPolynomial => (
+            i.fx,
+            &[-0.35, 0.12, 0.0005, -0.0003, -0.01, -0.2, 0.05, 0.002],
+        ),
+        LensModel::Equidistant => (640.0, &[-0.013, 0.0031, -0.0012, 0.0002]),
+    };
+    let intrinsics = Intrinsics::with_model(f, f, i.cx, i.cy, lens, d)
+        .expect("the coefficients above fit their models");
+    PinholeCamera::new(cam.width, cam.height, intrinsics)
 }
 
 /// Camera looking along base +x (optical z forward, x right, y down).
@@ -522,6 +542,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             width: cam.width,
             height: cam.height,
             intrinsics: Some(cam.intrinsics),
+            intrinsics_file: None,
             base_from_camera: PoseRecord::from(&camera_nominal),
             source: None,
             fps: None,
@@ -629,7 +650,7 @@ pub struct IntrinsicsViewTruth {
 /// distortion shows most). Close, tilted views are what pins the focal length down: at 1-3 m
 /// this small board leaves about 0.3% of spread in f from 10 views.
 pub fn simulate_intrinsics_views(views: usize, seed: u64) -> (Vec<RgbImage>, IntrinsicsTruth) {
-    simulate_intrinsics_views_with(views, seed, &PhotoOptions::default())
+    simulate_intrinsics_views_with(views, seed, &PhotoOptions::default(), LensModel::PlumbBob)
         .expect("no JPEG round trip, nothing to fail")
 }
 
@@ -640,10 +661,11 @@ pub fn simulate_intrinsics_views_with(
     views: usize,
     seed: u64,
     photo: &PhotoOptions,
+    lens: LensModel,
 ) -> Result<(Vec<RgbImage>, IntrinsicsTruth), String> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut photo_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7068_6f74_6f5f_6678);
-    let cam = checkerboard_camera();
+    let cam = checkerboard_camera_with(lens);
     let board = CheckerboardSpec::default();
     let base_from_camera = nominal_camera();
     let s = board.square_m;
