@@ -695,12 +695,13 @@ fn run() -> Result<()> {
             };
             let rig_file = Rig::load(&rig)?;
             let out = out.unwrap_or_else(|| data.join("calibrated-rig.toml"));
-            // Before any work: no output may be (or hold) the rig or a file of the session.
-            let session_files = lidarcam::output_file::files_under(&data, 100_000);
+            // Before any work: no output may be (or hold) the rig or a file the session
+            // reads (a previous run's outputs in the folder are replaced).
+            let session = Session::open(&data)?;
+            let session_files = session.input_files();
             let mut inputs: Vec<&std::path::Path> = vec![&rig];
             inputs.extend(session_files.iter().map(PathBuf::as_path));
             lidarcam::demo::refuse_calibration_overlap(&inputs, &rig_file, &out)?;
-            let session = Session::open(&data)?;
             let (report, files) = calibrate_and_write(&session, &rig_file, &rig, &out)
                 .map_err(|e| anyhow::anyhow!(e))?;
             if json {

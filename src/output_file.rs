@@ -228,29 +228,6 @@ pub fn refuse_overlap_in_dir(
     refuse_overlap(inputs, &outputs)
 }
 
-/// The files under `dir` (depth first, at most `limit`), as the inputs of a command reading a
-/// folder.
-pub fn files_under(dir: &Path, limit: usize) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let Ok(entries) = std::fs::read_dir(&d) else {
-            continue;
-        };
-        for e in entries.flatten() {
-            if out.len() >= limit {
-                return out;
-            }
-            match e.file_type() {
-                Ok(t) if t.is_dir() => stack.push(e.path()),
-                Ok(_) => out.push(e.path()),
-                Err(_) => {}
-            }
-        }
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

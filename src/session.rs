@@ -279,6 +279,21 @@ impl Session {
         })
     }
 
+    /// The files a calibration reads: the manifest, the truth when present, each pose's image
+    /// and scan files. Not the rest of the folder: a previous calibration's outputs there are
+    /// for the next run to replace.
+    pub fn input_files(&self) -> Vec<PathBuf> {
+        let mut files = vec![self.dir.join(MANIFEST)];
+        if self.truth.is_some() {
+            files.push(self.dir.join(TRUTH));
+        }
+        for pose in &self.manifest.poses {
+            files.push(self.dir.join(&pose.image));
+            files.extend(pose.scans.values().map(|s| self.dir.join(s)));
+        }
+        files
+    }
+
     /// Loads the image and scans of the `i`-th pose of the manifest. Any failure is a
     /// [`SessionError::PoseUnreadable`] naming the pose (and the image when it is the cause).
     pub fn load_pose(&self, i: usize) -> Result<PoseData, SessionError> {

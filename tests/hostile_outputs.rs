@@ -407,4 +407,11 @@ fn one_unreadable_or_wrong_size_view_costs_that_view() {
     let skipped = v["skipped"].as_array().unwrap();
     assert!(!skipped.iter().any(|s| s["pose"] == 2), "{v}");
     assert_eq!(v["lidars"].as_array().unwrap().len(), 2, "{v}");
+    // Run again on the same folder: the first run's outputs there are replaced, not taken
+    // for inputs (they once were, and a second calibration of a session was refused).
+    assert!(data.join("camera_camera_info.yaml").exists());
+    let (ok, again, err) = calibrate();
+    assert!(ok, "{err}");
+    let w: serde_json::Value = serde_json::from_str(&again).unwrap();
+    assert_eq!(w["lidars"], v["lidars"]);
 }

@@ -666,7 +666,10 @@ fn a_rig_takes_its_intrinsics_from_a_camera_info_or_kalibr_file() {
         text.contains("model = \"equidistant\"") && !text.contains("intrinsics_file"),
         "{text}"
     );
-    assert_eq!(Rig::load(&saved).unwrap().cameras[0].intrinsics, Some(fisheye));
+    assert_eq!(
+        Rig::load(&saved).unwrap().cameras[0].intrinsics,
+        Some(fisheye)
+    );
 
     // Kalibr: the camera whose rostopic is the rig camera's.
     std::fs::write(
