@@ -179,7 +179,7 @@ fn kalibr_camera(name: &str, cam: &Value) -> Result<CalibrationFile, String> {
         return Err(format!("`{}` must be [width, height]", key("resolution")));
     };
     let side = |x: f64| {
-        (x >= 1.0 && x <= 65_535.0 && x.fract() == 0.0)
+        ((1.0..=65_535.0).contains(&x) && x.fract() == 0.0)
             .then_some(x as u32)
             .ok_or_else(|| format!("`{}` must be whole pixels", key("resolution")))
     };

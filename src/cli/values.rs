@@ -148,6 +148,15 @@ pub const MAX_SIM_SECONDS: f64 = 3600.0;
 /// Highest camera frame rate, frames per second.
 pub const MAX_FPS: f64 = 60.0;
 
+/// `--model`: a lens model by its ROS name (`fisheye` is equidistant).
+pub fn lens_model(s: &str) -> Result<lidarcam::camera::LensModel, String> {
+    lidarcam::camera::LensModel::from_ros_name(s).ok_or_else(|| {
+        format!(
+            "`{s}` is not a lens model: plumb_bob, rational_polynomial or equidistant (fisheye)"
+        )
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -183,13 +192,4 @@ mod tests {
             assert!(board_size(bad).is_err(), "{bad}");
         }
     }
-}
-
-/// `--model`: a lens model by its ROS name (`fisheye` is equidistant).
-pub fn lens_model(s: &str) -> Result<lidarcam::camera::LensModel, String> {
-    lidarcam::camera::LensModel::from_ros_name(s).ok_or_else(|| {
-        format!(
-            "`{s}` is not a lens model: plumb_bob, rational_polynomial or equidistant (fisheye)"
-        )
-    })
 }
