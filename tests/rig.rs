@@ -578,11 +578,16 @@ fn rig_draft_of_a_mixed_real_robot_log() {
     assert_eq!(c.topic.as_deref(), Some("/camera/color/image_raw"));
     let k = c.intrinsics.unwrap();
     assert_eq!((k.fx, k.fy, k.cx, k.cy), (3.1, 3.2, 1.6, 1.1));
-    assert_eq!(k.coefficients(), &[0.1, -0.2, 0.001, 0.002, 0.03]);
+    // A rational_polynomial CameraInfo is kept whole (it was once cut to plumb_bob's five).
+    assert_eq!(k.model, lidarcam::camera::LensModel::RationalPolynomial);
+    assert_eq!(
+        k.coefficients(),
+        &[0.1, -0.2, 0.001, 0.002, 0.03, 0.4, 0.5, 0.6]
+    );
     assert!(
         comments_above(&text, "camera_color", "intrinsics")
             .join(" ")
-            .contains("approximated by its first five"),
+            .contains("(K, D, rational_polynomial)"),
         "{text}"
     );
     assert!((c.base_from_camera().translation.vector.z - 0.5).abs() < 1e-12);
