@@ -246,8 +246,12 @@ impl PinholeCamera {
         match self.intrinsics.model {
             LensModel::PlumbBob | LensModel::RationalPolynomial => {
                 let [k1, k2, p1, p2, k3, k4, k5, k6] = *d;
-                let radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
-                    / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)));
+                let mut radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                // plumb_bob skips the division: the simulator undistorts every pixel corner of
+                // a render with this, and the division cost its renders 20%.
+                if self.intrinsics.model == LensModel::RationalPolynomial {
+                    radial /= 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6));
+                }
                 Vector2::new(
                     x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
                     y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,

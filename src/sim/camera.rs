@@ -49,6 +49,8 @@ impl Default for RenderOptions {
 struct RayGrid {
     width: usize,
     coords: Vec<Vector3<f64>>,
+    /// Whether the rays are unit vectors (a fisheye) rather than (x, y, 1).
+    unit_rays: bool,
 }
 
 impl RayGrid {
@@ -68,7 +70,11 @@ impl RayGrid {
                 }
             })
             .collect();
-        RayGrid { width: w, coords }
+        RayGrid {
+            width: w,
+            coords,
+            unit_rays: cam.intrinsics.model == LensModel::Equidistant,
+        }
     }
 
     /// The ray at pixel position (u, v), (u + 0.5, v + 0.5) in the grid.
@@ -77,10 +83,15 @@ impl RayGrid {
         let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
         let (fx, fy) = (gx - ix as f64, gy - iy as f64);
         let c = |x: usize, y: usize| self.coords[y * self.width + x];
-        c(ix, iy) * ((1.0 - fx) * (1.0 - fy))
+        let mut ray = c(ix, iy) * ((1.0 - fx) * (1.0 - fy))
             + c(ix + 1, iy) * (fx * (1.0 - fy))
             + c(ix, iy + 1) * ((1.0 - fx) * fy)
-            + c(ix + 1, iy + 1) * (fx * fy)
+            + c(ix + 1, iy + 1) * (fx * fy);
+        // A pinhole's z is 1 at every corner; the weights' sum is 1 only to rounding.
+        if !self.unit_rays {
+            ray.z = 1.0;
+        }
+        ray
     }
 }
 
