@@ -3,12 +3,16 @@
 //! and Kalibr's camchain YAML (`camera_model: pinhole` with `radtan` or `equidistant`
 //! distortion). A rig names one with `intrinsics_file` (see [`crate::rig`]).
 //!
-//! Not for: writing Kalibr files, or camera models other than a pinhole with the lens models of
+//! [`kalibr_camchain_yaml`] writes the camchain a calibration gives, with each LiDAR's
+//! `T_cam_lidar`.
+//!
+//! Not for: camera models other than a pinhole with the lens models of
 //! [`crate::camera::LensModel`] (Kalibr's `omni`, `ds` and `eucm` are refused by name).
 
 use serde_norway::Value;
 
-use crate::camera::{Intrinsics, LensModel};
+use crate::camera::{Intrinsics, LensModel, PinholeCamera};
+use crate::geometry::Pose3;
 
 /// Intrinsics read from a file, with the image size it was calibrated for.
 #[derive(Debug, Clone, PartialEq)]
@@ -212,6 +216,58 @@ fn kalibr_camera(name: &str, cam: &Value) -> Result<CalibrationFile, String> {
     })
 }
 
+/// Kalibr's camchain YAML for one camera: `cam0` with `camera_model`, `intrinsics`,
+/// `distortion_model`, `distortion_coeffs`, `resolution`, `rostopic`, and `T_cam_lidar`: per
+/// LiDAR name, the 4x4 camera_from_lidar (Kalibr's `T_a_b` maps b's coordinates into a's).
+/// `Err` says why the lens has no Kalibr form: Kalibr's radtan has no k3, and it has no
+/// rational polynomial.
+pub fn kalibr_camchain_yaml(
+    cam: &PinholeCamera,
+    rostopic: &str,
+    camera_from_lidars: &[(String, Pose3)],
+) -> Result<String, String> {
+    let k = &cam.intrinsics;
+    let (model, coefficients) = match k.model {
+        LensModel::PlumbBob if k.distortion[4] != 0.0 => {
+            return Err(format!(
+                "plumb_bob with k3 = {} has no Kalibr form (radtan is k1 k2 p1 p2)",
+                k.distortion[4]
+            ));
+        }
+        LensModel::PlumbBob => ("radtan", &k.distortion[..4]),
+        LensModel::Equidistant => ("equidistant", k.coefficients()),
+        LensModel::RationalPolynomial => {
+            return Err("Kalibr has no rational_polynomial model".into());
+        }
+    };
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.12}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut out = format!(
+        "cam0:\n  camera_model: pinhole\n  intrinsics: [{}]\n  distortion_model: {model}\n  \
+         distortion_coeffs: [{}]\n  resolution: [{}, {}]\n  rostopic: {rostopic}\n",
+        list(&[k.fx, k.fy, k.cx, k.cy]),
+        list(coefficients),
+        cam.width,
+        cam.height
+    );
+    if !camera_from_lidars.is_empty() {
+        out.push_str("  T_cam_lidar:\n");
+        for (name, pose) in camera_from_lidars {
+            let m = pose.to_homogeneous();
+            out.push_str(&format!("    {name}:\n"));
+            for r in 0..4 {
+                let row: Vec<f64> = (0..4).map(|c| m[(r, c)]).collect();
+                out.push_str(&format!("    - [{}]\n", list(&row)));
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -329,6 +385,58 @@ cam1:
         // One camera needs no topic.
         let one = KALIBR.split("cam1:").next().unwrap();
         assert_eq!(parse_calibration_yaml(one, &[]).unwrap().width, 752);
+    }
+
+    #[test]
+    fn the_camchain_written_reads_back_with_its_transforms() {
+        let k = Intrinsics::with_model(
+            640.0,
+            641.0,
+            962.3,
+            597.8,
+            LensModel::Equidistant,
+            &[-0.013, 0.0031, -0.0012, 0.0002],
+        )
+        .unwrap();
+        let cam = PinholeCamera::new(1920, 1200, k);
+        let pose = Pose3::from_parts(
+            nalgebra::Translation3::new(0.1, -0.2, 0.05),
+            nalgebra::UnitQuaternion::from_euler_angles(0.1, -0.3, 1.2),
+        );
+        let yaml =
+            kalibr_camchain_yaml(&cam, "/fisheye/image_raw", &[("lidar".into(), pose)]).unwrap();
+        let back = parse_calibration_yaml(&yaml, &["/fisheye/image_raw"]).unwrap();
+        assert!((back.intrinsics.fx - k.fx).abs() < 1e-9);
+        assert_eq!(back.intrinsics.model, LensModel::Equidistant);
+        assert_eq!((back.width, back.height), (1920, 1200));
+        // T_cam_lidar maps a LiDAR point into the camera as the pose does.
+        let doc: Value = serde_norway::from_str(&yaml).unwrap();
+        let rows = doc["cam0"]["T_cam_lidar"]["lidar"].as_sequence().unwrap();
+        let m = nalgebra::Matrix4::from_fn(|r, c| rows[r][c].as_f64().unwrap());
+        let p = nalgebra::Point3::new(1.0, 2.0, 3.0);
+        let q = m * p.to_homogeneous();
+        assert!((q.xyz() - (pose * p).coords).norm() < 1e-9);
+        // No Kalibr form: plumb_bob with k3, rational_polynomial.
+        let k3 = PinholeCamera::new(
+            640,
+            480,
+            Intrinsics::plumb_bob(1.0, 1.0, 1.0, 1.0, [0.1, 0.0, 0.0, 0.0, 0.2]),
+        );
+        assert!(
+            kalibr_camchain_yaml(&k3, "/c", &[])
+                .unwrap_err()
+                .contains("k3")
+        );
+        let plain = PinholeCamera::new(
+            640,
+            480,
+            Intrinsics::plumb_bob(1.0, 1.0, 1.0, 1.0, [0.1, 0.0, 0.0, 0.0, 0.0]),
+        );
+        assert!(
+            kalibr_camchain_yaml(&plain, "/c", &[])
+                .unwrap()
+                .contains("distortion_model: radtan")
+        );
     }
 
     #[test]

@@ -36,6 +36,11 @@ pub enum OutputError {
 pub struct WrittenFiles {
     pub rig: PathBuf,
     pub camera_info: Option<PathBuf>,
+    /// Kalibr's camchain YAML (`<camera>_camchain.yaml`), when the lens has a Kalibr form.
+    pub camchain: Option<PathBuf>,
+    /// Why no camchain was written, when none was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camchain_skipped: Option<String>,
     pub static_transforms: PathBuf,
     pub overlays: Vec<PathBuf>,
 }
@@ -88,11 +93,10 @@ pub fn refuse_calibration_overlap(
     use crate::output_file::Output;
     let dir = out_rig.parent().map(Path::to_path_buf).unwrap_or_default();
     let mut files = vec![out_rig.to_path_buf(), dir.join("static_transforms.sh")];
-    files.extend(
-        rig.cameras
-            .iter()
-            .map(|c| dir.join(format!("{}_camera_info.yaml", c.name))),
-    );
+    for c in &rig.cameras {
+        files.push(dir.join(format!("{}_camera_info.yaml", c.name)));
+        files.push(dir.join(format!("{}_camchain.yaml", c.name)));
+    }
     let overlays = dir.join("overlays");
     let mut outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
     outputs.push(Output::Dir(&overlays));
@@ -122,6 +126,30 @@ pub fn write_calibration(
             Some(p)
         }
         None => None,
+    };
+    let (camchain, camchain_skipped) = match cam_spec.model() {
+        Some(model) => {
+            let lidars: Vec<(String, crate::geometry::Pose3)> = report
+                .lidars
+                .iter()
+                .filter_map(|l| {
+                    Some((
+                        l.result.name.clone(),
+                        l.result.extrinsic.as_ref()?.camera_from_lidar,
+                    ))
+                })
+                .collect();
+            match crate::camera_info::kalibr_camchain_yaml(&model, &cam_spec.topics().raw, &lidars)
+            {
+                Ok(text) => {
+                    let p = dir.join(format!("{}_camchain.yaml", cam_spec.name));
+                    write(&p, &text)?;
+                    (Some(p), None)
+                }
+                Err(why) => (None, Some(why)),
+            }
+        }
+        None => (None, Some("the camera has no intrinsics".to_string())),
     };
     let tf_path = dir.join("static_transforms.sh");
     let mut tf = String::from(
@@ -159,6 +187,8 @@ pub fn write_calibration(
     Ok(WrittenFiles {
         rig: out_rig.into(),
         camera_info,
+        camchain,
+        camchain_skipped,
         static_transforms: tf_path,
         overlays,
     })

@@ -716,6 +716,11 @@ fn run() -> Result<()> {
                 if let Some(c) = &files.camera_info {
                     println!("wrote {}", c.display());
                 }
+                match (&files.camchain, &files.camchain_skipped) {
+                    (Some(c), _) => println!("wrote {}", c.display()),
+                    (None, Some(why)) => println!("no Kalibr camchain: {why}"),
+                    (None, None) => {}
+                }
                 println!("wrote {}", files.static_transforms.display());
                 println!(
                     "wrote {} overlays in {}",

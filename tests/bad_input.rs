@@ -203,6 +203,28 @@ fn board_missing_from_some_poses_is_reported_and_the_rest_calibrate() {
             .contains("--child-frame-id lidar_low")
     );
     assert!(dir.join("overlays/pose_007.png").exists());
+    // Kalibr's camchain: the rig's intrinsics, and each LiDAR's T_cam_lidar is its extrinsic.
+    let camchain = std::fs::read_to_string(dir.join("camera_camchain.yaml")).unwrap();
+    let read = lidarcam::camera_info::parse_calibration_yaml(&camchain, &[]).unwrap();
+    assert_eq!(
+        Some(read.intrinsics),
+        common::rig().cameras[0].intrinsics,
+        "{camchain}"
+    );
+    let doc: serde_norway::Value = serde_norway::from_str(&camchain).unwrap();
+    for l in lidars {
+        let name = l["name"].as_str().unwrap();
+        let rows = doc["cam0"]["T_cam_lidar"][name].as_sequence().unwrap();
+        for (k, t) in l["extrinsic"]["translation_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            let m = rows[k][3].as_f64().unwrap();
+            assert!((m - t.as_f64().unwrap()).abs() < 1e-9, "{name}: {camchain}");
+        }
+    }
     // The calibrated rig loads again.
     lidarcam::rig::Rig::load(&dir.join("calibrated-rig.toml")).unwrap();
     std::fs::remove_dir_all(&dir).ok();

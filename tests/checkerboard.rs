@@ -244,6 +244,21 @@ fn single_shot_calibration_meets_the_targets_against_truth() {
         assert!((t[0] - j[0].as_f64().unwrap()).abs() < 1e-9);
         let coloured = lidarcam::pointcloud::read_cloud(&dir.join("coloured-cloud.ply")).unwrap();
         assert!(coloured.len() > 10_000 && coloured.rgb.is_some());
+        // Kalibr's camchain beside the rig: the 3D LiDAR's T_cam_lidar is the extrinsic.
+        let camchain = std::fs::read_to_string(v["camchain"].as_str().unwrap()).unwrap();
+        let doc: serde_norway::Value = serde_norway::from_str(&camchain).unwrap();
+        let name = &rig.cameras[0].name;
+        assert!(
+            camchain.contains(&format!("rostopic: /{name}/image_raw")),
+            "{camchain}"
+        );
+        let lidar = doc["cam0"]["T_cam_lidar"].as_mapping().unwrap();
+        assert_eq!(lidar.len(), 1, "{camchain}");
+        let rows = lidar.values().next().unwrap().as_sequence().unwrap();
+        assert!(
+            (rows[0][3].as_f64().unwrap() - t[0]).abs() < 1e-9,
+            "{camchain}"
+        );
     }
 }
 
@@ -375,6 +390,11 @@ fn fisheye_views_calibrate_with_the_equidistant_model() {
     assert_eq!(fish["model"], "equidistant");
     assert_eq!(fish["distortion"].as_array().unwrap().len(), 4);
     assert!(yaml.contains("distortion_model: equidistant"), "{yaml}");
+    let camchain = std::fs::read_to_string(fish["camchain"].as_str().unwrap()).unwrap();
+    assert!(
+        camchain.contains("distortion_model: equidistant"),
+        "{camchain}"
+    );
     let t = truth.intrinsics;
     for (key, t) in [("fx", t.fx), ("fy", t.fy)] {
         let e = fish[key].as_f64().unwrap();

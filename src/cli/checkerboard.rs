@@ -115,12 +115,16 @@ pub fn run_calibrate_intrinsics(
         inner_rows: board.1,
         square_m: square,
     };
-    // Before any work: the YAML to write may not be an image.
+    // Before any work: the YAMLs to write may not be images.
     if let Some(out) = &out {
         let inputs: Vec<&std::path::Path> = images.iter().map(PathBuf::as_path).collect();
+        let camchain = camchain_beside(out);
         lidarcam::output_file::refuse_overlap(
             &inputs,
-            &[lidarcam::output_file::Output::File(out)],
+            &[
+                lidarcam::output_file::Output::File(out),
+                lidarcam::output_file::Output::File(&camchain),
+            ],
         )?;
     }
     let mut size = None;
@@ -228,9 +232,20 @@ pub fn run_calibrate_intrinsics(
             .unwrap_or(std::path::Path::new("."))
             .join("camera_info.yaml")
     });
-    let yaml = PinholeCamera::new(w, h, k).camera_info_yaml("camera");
-    lidarcam::output_file::write_atomic(&camera_info, yaml)
+    let fitted = PinholeCamera::new(w, h, k);
+    lidarcam::output_file::write_atomic(&camera_info, fitted.camera_info_yaml("camera"))
         .with_context(|| format!("writing {}", camera_info.display()))?;
+    // Kalibr's form beside it; the topic is a placeholder (intrinsics come from images).
+    let (camchain, camchain_skipped) =
+        match lidarcam::camera_info::kalibr_camchain_yaml(&fitted, "/camera/image_raw", &[]) {
+            Ok(text) => {
+                let p = camchain_beside(&camera_info);
+                lidarcam::output_file::write_atomic(&p, text)
+                    .with_context(|| format!("writing {}", p.display()))?;
+                (Some(p), None)
+            }
+            Err(why) => (None, Some(why)),
+        };
     // With a simulated set (truth.toml beside the images folder), report the errors.
     let truth = images
         .first()
@@ -247,6 +262,8 @@ pub fn run_calibrate_intrinsics(
             "model": k.model.ros_name(),
             "distortion": k.coefficients(),
             "camera_info": camera_info,
+            "camchain": camchain,
+            "camchain_skipped": camchain_skipped,
             "rms_px": fit.rms_px,
             "images_used": fit.views_used,
             "images_skipped": skipped.iter().map(|(p, why)| serde_json::json!({"image": p, "why": why})).collect::<Vec<_>>(),
@@ -303,6 +320,11 @@ pub fn run_calibrate_intrinsics(
         );
         println!("  reprojection RMS {:.3} px; {seconds:.2} s", fit.rms_px);
         println!("  camera_info: {}", camera_info.display());
+        match (&camchain, &camchain_skipped) {
+            (Some(p), _) => println!("  Kalibr camchain: {}", p.display()),
+            (None, Some(why)) => println!("  no Kalibr camchain: {why}"),
+            (None, None) => {}
+        }
         if let Some(t) = &truth {
             println!(
                 "  against the truth: fx {:+.3}%  fy {:+.3}%  principal point {:.2} px",
@@ -316,6 +338,21 @@ pub fn run_calibrate_intrinsics(
         }
     }
     Ok(())
+}
+
+/// Where Kalibr's camchain goes beside a camera_info YAML: `camchain.yaml` beside
+/// `camera_info.yaml`, else `<stem>_camchain.yaml`.
+fn camchain_beside(camera_info: &std::path::Path) -> PathBuf {
+    let stem = camera_info
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = if stem == "camera_info" {
+        "camchain.yaml".to_string()
+    } else {
+        format!("{stem}_camchain.yaml")
+    };
+    camera_info.with_file_name(name)
 }
 
 /// RMS and largest distance of the used views' corners from the true projection of the
@@ -439,7 +476,11 @@ pub fn run_calibrate_checkerboard(
             inputs.push(&s.image);
         }
         let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
-        let mut files = vec![out.clone(), out_dir.join("coloured-cloud.ply")];
+        let mut files = vec![
+            out.clone(),
+            out_dir.join("coloured-cloud.ply"),
+            out_dir.join(format!("{}_camchain.yaml", cam_spec.name)),
+        ];
         files.extend((0..shots.len()).map(|k| out_dir.join(format!("coloured-cloud-{k}.ply"))));
         let outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
         refuse_overlap(&inputs, &outputs)?;
@@ -534,6 +575,21 @@ pub fn run_calibrate_checkerboard(
         ),
     )?;
     let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
+    // Kalibr's camchain beside the rig, with the 3D LiDAR's T_cam_lidar.
+    let lidar_name = lidar.name.as_str();
+    let (camchain, camchain_skipped) = match lidarcam::camera_info::kalibr_camchain_yaml(
+        &cam,
+        &cam_spec.topics().raw,
+        &[(lidar_name.to_string(), pose)],
+    ) {
+        Ok(text) => {
+            let p = out_dir.join(format!("{}_camchain.yaml", cam_spec.name));
+            lidarcam::output_file::write_atomic(&p, text)
+                .with_context(|| format!("writing {}", p.display()))?;
+            (Some(p), None)
+        }
+        Err(why) => (None, Some(why)),
+    };
     let mut coloured_files = Vec::new();
     for (k, (cloud, rgb)) in loaded.iter().enumerate() {
         let coloured = colour_cloud(cloud, rgb, &cam, &pose);
@@ -602,6 +658,8 @@ pub fn run_calibrate_checkerboard(
             "seconds": seconds,
             "rig": out,
             "coloured_clouds": coloured_files,
+            "camchain": camchain,
+            "camchain_skipped": camchain_skipped,
         });
         if let Some((rot, trans, heldout)) = truth_errors {
             v["rotation_error_deg"] = rot.into();
