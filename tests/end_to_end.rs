@@ -10,12 +10,20 @@ use crate::common;
 
 fn calibrate(seed: u64) -> VBoardReport {
     let sim = common::session(15, seed);
-    let dir = tempdir(&format!("e2e-{seed}"));
+    calibrate_simulated(&sim, &common::rig(), &format!("e2e-{seed}"))
+}
+
+fn calibrate_simulated(
+    sim: &lidarcam::sim::SimulatedSession,
+    rig: &lidarcam::rig::Rig,
+    name: &str,
+) -> VBoardReport {
+    let dir = tempdir(name);
     let session =
         Session::write(&dir, &sim.camera, &sim.lidars, &sim.poses, Some(&sim.truth)).unwrap();
     let (report, _) = calibrate_session(
         &session,
-        &common::rig(),
+        rig,
         Path::new("rig.toml"),
         &VBoardCalibrationConfig::default(),
     )
@@ -34,6 +42,58 @@ pub fn tempdir(name: &str) -> std::path::PathBuf {
 fn five_seeds_meet_the_accuracy_targets() {
     let _exclusive = crate::common::cpu_exclusive();
     let reports: Vec<VBoardReport> = (1..=5).map(calibrate).collect();
+    assert_targets(&reports, 13);
+    // The proportion factor from the calibration matches the true geometry within 5 %.
+    for r in &reports {
+        for s in &r.proportion_factor[0].samples {
+            let t = s.metres_per_px_true.unwrap();
+            assert!(
+                (s.metres_per_px - t).abs() / t < 0.05,
+                "proportion factor {} vs true {t} at {} m",
+                s.metres_per_px,
+                s.range_m
+            );
+        }
+    }
+}
+
+/// The same targets through a fisheye: the default rig's camera replaced by an equidistant
+/// lens of f = 320 px (640x480, about 115 degrees across), simulated and calibrated through
+/// that lens. At least 12 of 15 poses per seed (a wing's foot spans fewer pixels than through
+/// the f = 500 camera, and at 12-20 px its sub-pixel edge can come up short).
+#[test]
+fn a_fisheye_camera_meets_the_same_targets() {
+    let _exclusive = crate::common::cpu_exclusive();
+    use lidarcam::camera::{Intrinsics, LensModel};
+    let mut rig = common::rig();
+    let k = rig.cameras[0].intrinsics.unwrap();
+    rig.cameras[0].intrinsics = Some(
+        Intrinsics::with_model(
+            320.0,
+            320.0,
+            k.cx,
+            k.cy,
+            LensModel::Equidistant,
+            &[-0.013, 0.0031, -0.0012, 0.0002],
+        )
+        .unwrap(),
+    );
+    let reports: Vec<VBoardReport> = (1..=5)
+        .map(|seed| {
+            let sim = lidarcam::sim::simulate_vboard_session(
+                &rig,
+                &lidarcam::sim::VBoardSessionConfig::new(15, seed),
+            )
+            .unwrap();
+            calibrate_simulated(&sim, &rig, &format!("e2e-fisheye-{seed}"))
+        })
+        .collect();
+    assert_targets(&reports, 12);
+}
+
+/// Issue 2's targets on the median over the reports' seeds, and at least `min_poses` of 15
+/// poses used in each.
+fn assert_targets(reports: &[VBoardReport], min_poses: usize) {
     for name in ["lidar_low", "lidar_high"] {
         let per: Vec<_> = reports
             .iter()
@@ -51,7 +111,7 @@ fn five_seeds_meet_the_accuracy_targets() {
         );
         for l in &per {
             assert!(
-                l.result.poses_used >= 13,
+                l.result.poses_used >= min_poses,
                 "{name}: only {} of 15 simulated poses usable",
                 l.result.poses_used
             );
@@ -67,17 +127,5 @@ fn five_seeds_meet_the_accuracy_targets() {
         );
         assert!(rot <= 0.3, "{name}: rotation error {rot:.3} deg");
         assert!(trans <= 1.5, "{name}: translation error {trans:.2} cm");
-    }
-    // The proportion factor from the calibration matches the true geometry within 5 %.
-    for r in &reports {
-        for s in &r.proportion_factor[0].samples {
-            let t = s.metres_per_px_true.unwrap();
-            assert!(
-                (s.metres_per_px - t).abs() / t < 0.05,
-                "proportion factor {} vs true {t} at {} m",
-                s.metres_per_px,
-                s.range_m
-            );
-        }
     }
 }

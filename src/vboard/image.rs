@@ -87,8 +87,11 @@ pub enum ImageDetectionFailure {
     },
     #[error("the {wing:?} wing region is not a quadrilateral")]
     NotAQuadrilateral { wing: Wing },
-    #[error("the wings do not share a fold (corners {mismatch_px:.1} px apart)")]
-    NoSharedFold { mismatch_px: f64 },
+    #[error("the wings do not share a fold (corners {mismatch_px:.1} px apart, by their {stage})")]
+    NoSharedFold {
+        mismatch_px: f64,
+        stage: &'static str,
+    },
     #[error("the wings are in the wrong order: the left wing is right of the right wing")]
     WingsSwapped,
     #[error("the {wing:?} wing touches the image border: the whole board must be in view")]
@@ -600,6 +603,7 @@ pub fn detect_in_image(
     if coarse_mismatch > 8.0 {
         return Err(ImageDetectionFailure::NoSharedFold {
             mismatch_px: coarse_mismatch,
+            stage: "coarse outlines",
         });
     }
     if left[1].x > right[1].x || left[2].x > right[2].x {
@@ -607,12 +611,15 @@ pub fn detect_in_image(
     }
     let l = detect_wing(img, Wing::Left, &left, areas[0], board, camera)?;
     let r = detect_wing(img, Wing::Right, &right, areas[1], board, camera)?;
-    let mismatch = (l.corners[0] - r.corners[0])
+    // In raw pixels, what the image shows: a fisheye's ideal pixels are magnified towards
+    // the edge of its field, which would inflate the same mismatch there.
+    let mismatch = (l.corners_px[0] - r.corners_px[0])
         .norm()
-        .max((l.corners[3] - r.corners[3]).norm());
+        .max((l.corners_px[3] - r.corners_px[3]).norm());
     if mismatch > cfg.max_fold_mismatch_px {
         return Err(ImageDetectionFailure::NoSharedFold {
             mismatch_px: mismatch,
+            stage: "sub-pixel edges",
         });
     }
     Ok(ImageBoardDetection {
