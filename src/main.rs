@@ -182,6 +182,10 @@ enum SimCommand {
         /// placed anew, for joint calibration from several shots.
         #[arg(long, default_value_t = 0)]
         shot: u64,
+        /// The camera's lens: plumb_bob (default), rational_polynomial or equidistant (a
+        /// 1920x1200 fisheye about 150 degrees across).
+        #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
+        camera_model: lidarcam::camera::LensModel,
     },
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
@@ -541,9 +545,17 @@ fn run() -> Result<()> {
                     at_border,
                     duration,
                     shot,
+                    camera_model,
                 },
         } => cli::checkerboard::run_sim_checkerboard(
-            lidar, seed, shot, out, occluded, at_border, duration,
+            lidar,
+            seed,
+            shot,
+            out,
+            occluded,
+            at_border,
+            duration,
+            camera_model,
         )?,
         Command::Sim {
             what: SimCommand::Contours { count, seed, out },

@@ -215,6 +215,38 @@ fn calibrate_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
     )
 }
 
+/// The same single-shot targets through a fisheye: the 1920x1200 equidistant camera (about
+/// 150 degrees across) renders the shot, and the rig the shot writes carries its lens.
+#[test]
+fn a_fisheye_camera_meets_the_single_shot_targets() {
+    let _exclusive = crate::common::cpu_exclusive();
+    for seed in [1, 2] {
+        let mut config = CheckerboardSimConfig::new(Lidar3dModel::Avia, seed);
+        config.lens = lidarcam::camera::LensModel::Equidistant;
+        let s = simulate_checkerboard(&config);
+        let dir = shot_dir(&format!("fisheye-{seed}"), &s);
+        let rig = lidarcam::rig::Rig::load(&dir.join("rig.toml")).unwrap();
+        assert_eq!(
+            rig.cameras[0].intrinsics.unwrap().model,
+            lidarcam::camera::LensModel::Equidistant
+        );
+        let v = calibrate_json(&dir, &[]);
+        assert_eq!(v["shots"][0]["camera_corners"], 54, "{v}");
+        let rot = v["rotation_error_deg"].as_f64().unwrap();
+        let trans = v["translation_error_cm"].as_f64().unwrap();
+        let heldout = v["heldout_mean_px"].as_f64().unwrap();
+        assert!(rot < 0.15, "seed {seed}: rotation error {rot:.3} deg");
+        assert!(trans < 1.5, "seed {seed}: translation error {trans:.2} cm");
+        assert!(heldout < 0.7, "seed {seed}: held-out mean {heldout:.3} px");
+        let camchain = std::fs::read_to_string(v["camchain"].as_str().unwrap()).unwrap();
+        assert!(
+            camchain.contains("distortion_model: equidistant"),
+            "{camchain}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
+
 #[test]
 fn single_shot_calibration_meets_the_targets_against_truth() {
     let _exclusive = crate::common::cpu_exclusive();

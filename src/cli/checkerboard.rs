@@ -28,9 +28,11 @@ pub fn run_sim_checkerboard(
     occluded: bool,
     at_border: bool,
     duration: f64,
+    lens: LensModel,
 ) -> Result<()> {
     let start = Instant::now();
     let mut config = CheckerboardSimConfig::new(model, seed);
+    config.lens = lens;
     config.shot = shot_number;
     config.occluded = occluded;
     config.at_border = at_border;

@@ -53,6 +53,9 @@ pub struct CheckerboardSimConfig {
     pub samples_per_side: usize,
     /// Range of the board's distance from the camera, metres. Default 2 to 3.
     pub distance_m: (f64, f64),
+    /// The camera's lens, when `camera` is not given ([`checkerboard_camera_with`]). Default
+    /// plumb_bob, [`checkerboard_camera`].
+    pub lens: LensModel,
     /// Another camera instead of [`checkerboard_camera`] at its random pose: its model,
     /// its true pose and its nominal pose on the base (to compare calibrations of one camera).
     pub camera: Option<(PinholeCamera, Pose3, Pose3)>,
@@ -74,6 +77,7 @@ impl CheckerboardSimConfig {
             image_noise_sigma: 2.0,
             samples_per_side: 4,
             distance_m: (2.0, 3.0),
+            lens: LensModel::PlumbBob,
             camera: None,
             lidar_nominal: None,
         }
@@ -328,7 +332,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
     let (cam, base_from_camera, camera_nominal) = match config.camera {
         Some(c) => c,
         None => (
-            checkerboard_camera(),
+            checkerboard_camera_with(config.lens),
             perturbed(&nominal_camera(), &mut rng),
             nominal_camera(),
         ),
