@@ -547,16 +547,15 @@ fn run() -> Result<()> {
                     shot,
                     camera_model,
                 },
-        } => cli::checkerboard::run_sim_checkerboard(
-            lidar,
-            seed,
-            shot,
-            out,
-            occluded,
-            at_border,
-            duration,
-            camera_model,
-        )?,
+        } => {
+            let mut config = lidarcam::sim::checkerboard::CheckerboardSimConfig::new(lidar, seed);
+            config.lens = camera_model;
+            config.shot = shot;
+            config.occluded = occluded;
+            config.at_border = at_border;
+            config.duration_s = duration;
+            cli::checkerboard::run_sim_checkerboard(&config, out)?
+        }
         Command::Sim {
             what: SimCommand::Contours { count, seed, out },
         } => {

@@ -12,32 +12,16 @@ use lidarcam::calib::intrinsics::{IntrinsicsOptions, IntrinsicsView, calibrate_i
 use lidarcam::camera::{LensModel, PinholeCamera};
 use lidarcam::checkerboard::{BoardSpec, DetectOptions, detect_checkerboard, gray_f32};
 use lidarcam::geometry::{PoseRecord, rotation_error_deg};
-use lidarcam::lidar3d::Lidar3dModel;
 use lidarcam::pointcloud::{PointCloud, read_cloud, write_cloud};
 use lidarcam::rig::{Lidar3dCalibration, Rig};
 use lidarcam::sim::checkerboard::{
     CheckerboardSimConfig, CheckerboardTruth, heldout_errors, simulate_checkerboard, write_shot,
 };
 
-/// `lidarcam sim checkerboard`.
-pub fn run_sim_checkerboard(
-    model: Lidar3dModel,
-    seed: u64,
-    shot_number: u64,
-    out: PathBuf,
-    occluded: bool,
-    at_border: bool,
-    duration: f64,
-    lens: LensModel,
-) -> Result<()> {
+/// `lidarcam sim checkerboard`: the shot `config` describes, written to `out`.
+pub fn run_sim_checkerboard(config: &CheckerboardSimConfig, out: PathBuf) -> Result<()> {
     let start = Instant::now();
-    let mut config = CheckerboardSimConfig::new(model, seed);
-    config.lens = lens;
-    config.shot = shot_number;
-    config.occluded = occluded;
-    config.at_border = at_border;
-    config.duration_s = duration;
-    let shot = simulate_checkerboard(&config);
+    let shot = simulate_checkerboard(config);
     write_shot(&shot, &out).map_err(|e| anyhow!(e))?;
     let cam_visible = shot
         .truth
