@@ -262,15 +262,9 @@ impl PinholeCamera {
                 if r < 1e-15 {
                     return *p;
                 }
-                self.equidistant_scale(r.atan(), r) * p
+                self.equidistant_theta_d(r.atan()) / r * p
             }
         }
-    }
-
-    /// Equidistant: theta_d / rho, the factor from (x, y) with |(x, y)| = rho at angle theta
-    /// to the distorted normalised point.
-    fn equidistant_scale(&self, theta: f64, rho: f64) -> f64 {
-        self.equidistant_theta_d(theta) / rho
     }
 
     /// Equidistant: the image radius (normalised) of a ray at `theta` from the axis.
@@ -533,35 +527,20 @@ mod tests {
         }
     }
 
+    /// A 1280x960 camera of `model` with fx 400, fy 410 and the principal point at the centre.
+    fn camera_of(model: LensModel, coefficients: &[f64]) -> PinholeCamera {
+        let k = Intrinsics::with_model(400.0, 410.0, 640.0, 480.0, model, coefficients);
+        PinholeCamera::new(1280, 960, k.unwrap())
+    }
+
     fn fisheye() -> PinholeCamera {
-        PinholeCamera::new(
-            1280,
-            960,
-            Intrinsics::with_model(
-                400.0,
-                410.0,
-                640.0,
-                480.0,
-                LensModel::Equidistant,
-                &[0.05, -0.01, 0.002, -0.0003],
-            )
-            .unwrap(),
-        )
+        camera_of(LensModel::Equidistant, &[0.05, -0.01, 0.002, -0.0003])
     }
 
     fn rational() -> PinholeCamera {
-        PinholeCamera::new(
-            1280,
-            960,
-            Intrinsics::with_model(
-                400.0,
-                410.0,
-                640.0,
-                480.0,
-                LensModel::RationalPolynomial,
-                &[-0.3, 0.1, 0.001, -0.002, 0.01, 0.05, -0.02, 0.003],
-            )
-            .unwrap(),
+        camera_of(
+            LensModel::RationalPolynomial,
+            &[-0.3, 0.1, 0.001, -0.002, 0.01, 0.05, -0.02, 0.003],
         )
     }
 

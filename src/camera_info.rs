@@ -133,12 +133,8 @@ fn ros_camera_info(doc: &Value) -> Result<CalibrationFile, String> {
         Some(v) => numbers(v, "distortion_coefficients.data")?,
         None => Vec::new(),
     };
-    // camera_calibration writes plumb_bob with 5 coefficients; some drivers pad to 8 zeros.
-    let d = if model == LensModel::PlumbBob && d.len() > 5 && d[5..].iter().all(|c| *c == 0.0) {
-        &d[..5]
-    } else {
-        &d[..]
-    };
+    // Too many coefficients are left for `with_model` to refuse with the model's count.
+    let d = ros_coefficients(model, &d).unwrap_or(&d);
     let intrinsics = Intrinsics::with_model(k[0], k[4], k[2], k[5], model, d)
         .map_err(|e| format!("camera_matrix / distortion_coefficients: {e}"))?;
     Ok(CalibrationFile {
@@ -147,6 +143,36 @@ fn ros_camera_info(doc: &Value) -> Result<CalibrationFile, String> {
         intrinsics,
         format: "ROS camera_info".into(),
     })
+}
+
+/// Writes [`kalibr_camchain_yaml`] to `path`: `(Some(path), None)` when written, `(None,
+/// Some(why))` when the lens has no Kalibr form (nothing is written then).
+pub fn write_kalibr_camchain(
+    path: &std::path::Path,
+    cam: &PinholeCamera,
+    rostopic: &str,
+    camera_from_lidars: &[(String, Pose3)],
+) -> std::io::Result<(Option<std::path::PathBuf>, Option<String>)> {
+    match kalibr_camchain_yaml(cam, rostopic, camera_from_lidars) {
+        Ok(text) => {
+            crate::output_file::write_atomic(path, text)?;
+            Ok((Some(path.to_path_buf()), None))
+        }
+        Err(why) => Ok((None, Some(why))),
+    }
+}
+
+/// A ROS `D` as `model` holds it: all of it when it fits the model's count, or for plumb_bob
+/// its first five when the rest are zeros (camera_calibration writes five; some drivers pad to
+/// eight, as rational_polynomial's). `None` when it does not fit.
+pub fn ros_coefficients(model: LensModel, d: &[f64]) -> Option<&[f64]> {
+    if d.len() <= model.coefficient_count() {
+        Some(d)
+    } else if model == LensModel::PlumbBob && d[5..].iter().all(|c| *c == 0.0) {
+        Some(&d[..5])
+    } else {
+        None
+    }
 }
 
 fn kalibr_camera(name: &str, cam: &Value) -> Result<CalibrationFile, String> {

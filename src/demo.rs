@@ -139,15 +139,9 @@ pub fn write_calibration(
                     ))
                 })
                 .collect();
-            match crate::camera_info::kalibr_camchain_yaml(&model, &cam_spec.topics().raw, &lidars)
-            {
-                Ok(text) => {
-                    let p = dir.join(format!("{}_camchain.yaml", cam_spec.name));
-                    write(&p, &text)?;
-                    (Some(p), None)
-                }
-                Err(why) => (None, Some(why)),
-            }
+            let p = dir.join(format!("{}_camchain.yaml", cam_spec.name));
+            crate::camera_info::write_kalibr_camchain(&p, &model, &cam_spec.topics().raw, &lidars)
+                .map_err(|source| OutputError::Write { path: p, source })?
         }
         None => (None, Some("the camera has no intrinsics".to_string())),
     };

@@ -16,6 +16,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::camera::{Intrinsics, LensModel};
+use crate::camera_info::ros_coefficients;
 use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar2d::LidarModel;
 use crate::lidar3d::Lidar3dModel;
@@ -968,10 +969,11 @@ fn intrinsics_from_info(
     } else {
         LensModel::from_ros_name(name)
     };
-    let (model, coefficients, note) = match model {
-        Some(m) if info.d.len() <= m.coefficient_count() => (
+    let fitted = model.and_then(|m| Some((m, ros_coefficients(m, &info.d)?)));
+    let (model, coefficients, note) = match fitted {
+        Some((m, c)) if c.len() == info.d.len() => (
             m,
-            &info.d[..],
+            c,
             format!(
                 "from {topic} (K, D, {})",
                 if name.is_empty() {
@@ -981,15 +983,14 @@ fn intrinsics_from_info(
                 }
             ),
         ),
-        // Some drivers write plumb_bob with trailing zeros (8 of them, as rational's).
-        Some(LensModel::PlumbBob) if info.d[5..].iter().all(|c| *c == 0.0) => (
-            LensModel::PlumbBob,
-            &info.d[..5],
+        Some((m, c)) => (
+            m,
+            c,
             format!(
                 "from {topic} (K, D, plumb_bob; its zero coefficients past the fifth left out)"
             ),
         ),
-        _ => {
+        None => {
             d.note(
                 table,
                 "intrinsics",

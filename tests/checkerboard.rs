@@ -310,24 +310,25 @@ fn occluded_and_border_shots_still_calibrate() {
     }
 }
 
+/// `sim intrinsics --views 10 --seed 5` with `extra` options into a fresh temporary folder
+/// named for `name`: the folder and the ten image paths.
+fn ten_rendered_views(name: &str, extra: &[&str]) -> (PathBuf, Vec<String>) {
+    let dir = std::env::temp_dir().join(format!("lidarcam-intr-{name}{}", std::process::id()));
+    let mut args = vec!["sim", "intrinsics", "--views", "10", "--seed", "5"];
+    args.extend(extra);
+    args.extend(["--out", dir.to_str().unwrap()]);
+    let (ok, _, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let images = (0..10)
+        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
+        .collect();
+    (dir, images)
+}
+
 #[test]
 fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
     let _exclusive = crate::common::cpu_exclusive();
-    let dir = std::env::temp_dir().join(format!("lidarcam-intr-{}", std::process::id()));
-    let (ok, _, err) = lidarcam(&[
-        "sim",
-        "intrinsics",
-        "--views",
-        "10",
-        "--seed",
-        "5",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
-    let images: Vec<String> = (0..10)
-        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
-        .collect();
+    let (dir, images) = ten_rendered_views("", &[]);
     let mut args = vec![
         "calibrate",
         "intrinsics",
@@ -376,29 +377,13 @@ fn intrinsics_from_ten_rendered_views_are_within_half_a_percent() {
 #[test]
 fn fisheye_views_calibrate_with_the_equidistant_model() {
     let _exclusive = crate::common::cpu_exclusive();
-    let dir = std::env::temp_dir().join(format!("lidarcam-intr-fisheye-{}", std::process::id()));
-    let (ok, _, err) = lidarcam(&[
-        "sim",
-        "intrinsics",
-        "--views",
-        "10",
-        "--seed",
-        "5",
-        "--camera-model",
-        "equidistant",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let (dir, images) = ten_rendered_views("fisheye-", &["--camera-model", "equidistant"]);
     let truth: lidarcam::sim::checkerboard::IntrinsicsTruth =
         toml::from_str(&std::fs::read_to_string(dir.join("truth.toml")).unwrap()).unwrap();
     assert_eq!(
         truth.intrinsics.model,
         lidarcam::camera::LensModel::Equidistant
     );
-    let images: Vec<String> = (0..10)
-        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
-        .collect();
     let fit = |model: &str| {
         let yaml = dir.join(format!("{model}.yaml"));
         let mut args = vec![
@@ -685,27 +670,10 @@ fn several_shots_calibrate_jointly_and_frames_merge() {
 #[test]
 fn intrinsics_from_photo_like_views_with_glare_jpeg_and_hands() {
     let _exclusive = crate::common::cpu_exclusive();
-    let dir = std::env::temp_dir().join(format!("lidarcam-intr-photo-{}", std::process::id()));
-    let (ok, _, err) = lidarcam(&[
-        "sim",
-        "intrinsics",
-        "--views",
-        "10",
-        "--seed",
-        "5",
-        "--glare",
-        "--hands",
-        "--jpeg-quality",
-        "75",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let (dir, images) =
+        ten_rendered_views("photo-", &["--glare", "--hands", "--jpeg-quality", "75"]);
     let truth_text = std::fs::read_to_string(dir.join("truth.toml")).unwrap();
     assert!(truth_text.contains("jpeg_quality = 75"), "{truth_text}");
-    let images: Vec<String> = (0..10)
-        .map(|k| dir.join(format!("images/{k:02}.png")).display().to_string())
-        .collect();
     let mut args = vec![
         "calibrate",
         "intrinsics",

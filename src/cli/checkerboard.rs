@@ -222,16 +222,10 @@ pub fn run_calibrate_intrinsics(
     lidarcam::output_file::write_atomic(&camera_info, fitted.camera_info_yaml("camera"))
         .with_context(|| format!("writing {}", camera_info.display()))?;
     // Kalibr's form beside it; the topic is a placeholder (intrinsics come from images).
+    let p = camchain_beside(&camera_info);
     let (camchain, camchain_skipped) =
-        match lidarcam::camera_info::kalibr_camchain_yaml(&fitted, "/camera/image_raw", &[]) {
-            Ok(text) => {
-                let p = camchain_beside(&camera_info);
-                lidarcam::output_file::write_atomic(&p, text)
-                    .with_context(|| format!("writing {}", p.display()))?;
-                (Some(p), None)
-            }
-            Err(why) => (None, Some(why)),
-        };
+        lidarcam::camera_info::write_kalibr_camchain(&p, &fitted, "/camera/image_raw", &[])
+            .with_context(|| format!("writing {}", p.display()))?;
     // With a simulated set (truth.toml beside the images folder), report the errors.
     let truth = images
         .first()
@@ -562,20 +556,14 @@ pub fn run_calibrate_checkerboard(
     )?;
     let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
     // Kalibr's camchain beside the rig, with the 3D LiDAR's T_cam_lidar.
-    let lidar_name = lidar.name.as_str();
-    let (camchain, camchain_skipped) = match lidarcam::camera_info::kalibr_camchain_yaml(
+    let p = out_dir.join(format!("{}_camchain.yaml", cam_spec.name));
+    let (camchain, camchain_skipped) = lidarcam::camera_info::write_kalibr_camchain(
+        &p,
         &cam,
         &cam_spec.topics().raw,
-        &[(lidar_name.to_string(), pose)],
-    ) {
-        Ok(text) => {
-            let p = out_dir.join(format!("{}_camchain.yaml", cam_spec.name));
-            lidarcam::output_file::write_atomic(&p, text)
-                .with_context(|| format!("writing {}", p.display()))?;
-            (Some(p), None)
-        }
-        Err(why) => (None, Some(why)),
-    };
+        &[(lidar.name.clone(), pose)],
+    )
+    .with_context(|| format!("writing {}", p.display()))?;
     let mut coloured_files = Vec::new();
     for (k, (cloud, rgb)) in loaded.iter().enumerate() {
         let coloured = colour_cloud(cloud, rgb, &cam, &pose);
