@@ -186,6 +186,11 @@ enum SimCommand {
         /// 1920x1200 fisheye about 150 degrees across).
         #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
         camera_model: lidarcam::camera::LensModel,
+        /// The board as shot for a sparse LiDAR: 6 x 8 inner corners of 100 mm on a
+        /// 1000 x 800 mm panel (print 10 mm off centre), 2.5-6 m away, turned 20-45 degrees
+        /// about its normal.
+        #[arg(long)]
+        panel: bool,
     },
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
@@ -277,10 +282,12 @@ enum CalibrateCommand {
         /// 3600).
         #[arg(long, value_parser = positive_up_to(MAX_SIM_SECONDS))]
         window: Option<f64>,
-        /// Where the LiDAR's 3D corners come from: the pattern fitted to all board points,
-        /// or the detected corners lifted one by one (the paper's way).
-        #[arg(long, value_enum, default_value_t = lidarcam::calib::checkerboard::LidarCorners::Fitted)]
-        lidar_corners: lidarcam::calib::checkerboard::LidarCorners,
+        /// Where the LiDAR's 3D corners come from: the pattern fitted to all board points
+        /// (`fitted`, the default), the detected corners lifted one by one (`lifted`, the
+        /// paper's way), or the board's pose from its panel's outline in the rings (`panel`,
+        /// the default for a vlp-16, whose rings cannot resolve the squares).
+        #[arg(long, value_enum)]
+        lidar_corners: Option<lidarcam::calib::checkerboard::LidarCorners>,
         /// The calibrated rig to write (default: calibrated-rig.toml beside the first cloud);
         /// the coloured cloud goes beside it.
         #[arg(long)]
@@ -546,9 +553,14 @@ fn run() -> Result<()> {
                     duration,
                     shot,
                     camera_model,
+                    panel,
                 },
         } => {
-            let mut config = lidarcam::sim::checkerboard::CheckerboardSimConfig::new(lidar, seed);
+            let mut config = if panel {
+                lidarcam::sim::checkerboard::CheckerboardSimConfig::panel_session(lidar, seed)
+            } else {
+                lidarcam::sim::checkerboard::CheckerboardSimConfig::new(lidar, seed)
+            };
             config.lens = camera_model;
             config.shot = shot;
             config.occluded = occluded;

@@ -351,6 +351,66 @@ pub struct CheckerboardSpec {
     /// Light border around the squares, metres. Default 0.
     #[serde(default, deserialize_with = "crate::checked::non_negative")]
     pub margin_m: f64,
+    /// The panel the print is mounted on: its size along the pattern's columns (the long
+    /// side, corner index i) and rows, metres. Default: the print itself (squares plus
+    /// margin). A sparse LiDAR (VLP-16) finds the board by this outline.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::positive_opt"
+    )]
+    pub board_width_m: Option<f64>,
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::checked::positive_opt"
+    )]
+    pub board_height_m: Option<f64>,
+    /// The pattern's centre from the panel's centre, along the pattern's columns and rows,
+    /// metres. Default [0, 0].
+    #[serde(default, skip_serializing_if = "is_zero_offset")]
+    pub pattern_offset_m: [f64; 2],
+}
+
+fn is_zero_offset(o: &[f64; 2]) -> bool {
+    *o == [0.0, 0.0]
+}
+
+impl CheckerboardSpec {
+    /// The pattern's extent, squares and margin, in board coordinates (corner (i, j) at
+    /// (i s, j s)): (x0, y0, x1, y1).
+    pub fn print_outline(&self) -> [f64; 4] {
+        let (s, m) = (self.square_m, self.margin_m);
+        [
+            -s - m,
+            -s - m,
+            self.inner_cols as f64 * s + m,
+            self.inner_rows as f64 * s + m,
+        ]
+    }
+
+    /// The panel's extent in board coordinates (x0, y0, x1, y1): the print's when the rig
+    /// gives no panel size.
+    pub fn panel_outline(&self) -> [f64; 4] {
+        let print = self.print_outline();
+        let (w, h) = (
+            self.board_width_m.unwrap_or(print[2] - print[0]),
+            self.board_height_m.unwrap_or(print[3] - print[1]),
+        );
+        let s = self.square_m;
+        let pattern_centre = [
+            (self.inner_cols - 1) as f64 * s / 2.0,
+            (self.inner_rows - 1) as f64 * s / 2.0,
+        ];
+        let cx = pattern_centre[0] - self.pattern_offset_m[0];
+        let cy = pattern_centre[1] - self.pattern_offset_m[1];
+        [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]
+    }
+
+    /// Whether the rig says the print sits on a larger panel.
+    pub fn has_panel(&self) -> bool {
+        self.board_width_m.is_some() || self.board_height_m.is_some()
+    }
 }
 
 impl Default for CheckerboardSpec {
@@ -361,6 +421,9 @@ impl Default for CheckerboardSpec {
             inner_rows: 6,
             square_m: 0.05,
             margin_m: 0.03,
+            board_width_m: None,
+            board_height_m: None,
+            pattern_offset_m: [0.0, 0.0],
         }
     }
 }
@@ -757,6 +820,34 @@ impl Rig {
                         ),
                     ));
                 }
+            }
+            // The print must lie on its panel (a millimetre of slack for rounded sizes).
+            let (print, panel) = (b.print_outline(), b.panel_outline());
+            let inside = panel[0] <= print[0] + 1e-3
+                && panel[1] <= print[1] + 1e-3
+                && panel[2] >= print[2] - 1e-3
+                && panel[3] >= print[3] - 1e-3;
+            if !inside || !b.pattern_offset_m.iter().all(|v| v.is_finite()) {
+                let key = if b.pattern_offset_m != [0.0, 0.0] {
+                    "checkerboard.pattern_offset_m"
+                } else if b.board_width_m.is_some() {
+                    "checkerboard.board_width_m"
+                } else {
+                    "checkerboard.board_height_m"
+                };
+                return Err(invalid(
+                    key,
+                    0,
+                    format!(
+                        "the print ({:.3} x {:.3} m: squares and margin) does not fit on the {:.3} x {:.3} m panel at offset [{}, {}]",
+                        print[2] - print[0],
+                        print[3] - print[1],
+                        panel[2] - panel[0],
+                        panel[3] - panel[1],
+                        b.pattern_offset_m[0],
+                        b.pattern_offset_m[1]
+                    ),
+                ));
             }
         }
         if let Some(b) = &self.vboard {

@@ -21,7 +21,7 @@ use nalgebra::{Matrix3, Point2, Point3};
 use rand::SeedableRng;
 
 use crate::calib::homography;
-use crate::calib::pnp::{PnpError, reprojection_errors, solve_pnp};
+use crate::calib::pnp::{PnpError, refine_pose, reprojection_errors, solve_pnp};
 use crate::camera::PinholeCamera;
 use crate::checkerboard::{
     BoardSpec, DetectError, DetectOptions, Detection, Placement, detect_checkerboard,
@@ -30,7 +30,8 @@ use crate::geometry::{Pose3, rms, rotation_error_deg};
 use crate::lidar3d::board::{
     BoardPoseFit, PatternFit, Plane, PlaneFrame, RayPoint, Rigid2, fit_board_pose, fit_pattern,
 };
-use crate::lidar3d::{SphericalProjection, intensity_image};
+use crate::lidar3d::panel::{PanelError, PanelFit, fit_panel};
+use crate::lidar3d::{FiringPattern, Lidar3dModel, SphericalProjection, intensity_image};
 use crate::pointcloud::PointCloud;
 use crate::rig::CheckerboardSpec;
 
@@ -45,6 +46,10 @@ pub enum LidarCorners {
     Fitted,
     /// The corners detected in the intensity image, lifted onto the board plane one by one.
     Lifted,
+    /// From the board's pose fitted to its panel's outline in the rings (no corner is seen in
+    /// the LiDAR: for rings too sparse to resolve the squares, as a VLP-16's; see
+    /// [`crate::lidar3d::panel`]). Needs the rig's nominal poses to know where to look.
+    Panel,
 }
 
 /// How a grid was placed on the board.
@@ -69,6 +74,8 @@ pub struct CheckerboardOptions {
     pub match_tolerance_squares: f64,
     /// Seed of the plane RANSAC (results are deterministic).
     pub seed: u64,
+    /// The LiDAR's firing pattern, for [`LidarCorners::Panel`] (its azimuth step and beams).
+    pub firing: Option<FiringPattern>,
 }
 
 impl CheckerboardOptions {
@@ -78,7 +85,19 @@ impl CheckerboardOptions {
             lidar_corners: LidarCorners::Fitted,
             match_tolerance_squares: 0.3,
             seed: 7,
+            firing: None,
         }
+    }
+
+    /// The options for a LiDAR model: its projection and firing pattern, and the panel's
+    /// outline for a model whose rings cannot resolve the squares.
+    pub fn for_model(model: Lidar3dModel) -> Self {
+        let mut o = Self::new(model.default_projection());
+        o.firing = model.firing();
+        if model.sparse_rings() {
+            o.lidar_corners = LidarCorners::Panel;
+        }
+        o
     }
 }
 
@@ -125,6 +144,16 @@ pub enum CheckerboardError {
     TooFewMatches { shot: Option<usize>, matched: usize },
     #[error("solving the pose: {0}")]
     Pnp(#[from] PnpError),
+    #[error("shot {shot}: the board's panel in the cloud: {source}")]
+    Panel { shot: usize, source: PanelError },
+    #[error(
+        "shot {shot}: the board is found by its panel near where the camera puts it, which needs the rig's nominal poses: give [lidar3d] base_from_lidar (and the camera's base_from_camera)"
+    )]
+    PanelNeedsNominal { shot: usize },
+    #[error(
+        "shot {shot}: --lidar-corners panel needs a spinning LiDAR model (its rings and azimuth step)"
+    )]
+    PanelNeedsRings { shot: usize },
     #[error(
         "shot {shot}: the best extrinsic found is {rotation_deg:.1} degrees and {translation_m:.2} m from the rig's nominal mounting; the board was probably misread (partial board?), or the nominal poses in the rig are wrong"
     )]
@@ -167,6 +196,13 @@ pub struct ShotAnalysis {
     pub pattern: Option<PatternFit>,
     /// The board's pose fitted to all its points (the fitted corners come from it).
     pub board_pose: Option<BoardPoseFit>,
+    /// The board's pose from its panel ([`LidarCorners::Panel`]; the LiDAR then detects no
+    /// corner: `lidar_corners` and `matched` are 0, `measured_square_m` is NaN).
+    pub panel: Option<PanelFit>,
+    /// The correspondences under the other placements of the camera's grid that its image
+    /// cannot tell apart (a symmetric board); [`solve`] picks the one the other shots agree
+    /// with.
+    pub alternatives: Vec<Vec<Correspondence>>,
     pub lidar_method: LidarCorners,
 }
 
@@ -630,6 +666,9 @@ pub fn analyse_shot(
     let spec = board_spec(board);
     let cam_det = detect_checkerboard(image, &spec, &DetectOptions::camera())
         .map_err(|source| CheckerboardError::CameraDetection { shot, source })?;
+    if options.lidar_corners == LidarCorners::Panel {
+        return panel_shot(shot, cam, board, image, cloud, &cam_det, nominal, options);
+    }
     let intensity = intensity_image(cloud, &options.projection);
     let lidar_det = detect_checkerboard(&intensity.image, &spec, &DetectOptions::lidar_intensity())
         .map_err(|source| CheckerboardError::LidarDetection { shot, source })?;
@@ -722,6 +761,125 @@ pub fn analyse_shot(
         }
         None => Err(last_error.unwrap_or(CheckerboardError::NoBoardPlane { shot, points: 0 })),
     }
+}
+
+/// A shot whose LiDAR side is the board's panel: for each placement of the camera's grid,
+/// the camera's board pose through the nominal extrinsic says where the panel is; the panel
+/// fit there gives the board's pose in the LiDAR frame, and every camera corner its LiDAR
+/// position. The placement nearest the nominal extrinsic is chosen; the others the image
+/// cannot tell apart are kept as alternatives for the joint solve.
+#[allow(clippy::too_many_arguments)]
+fn panel_shot(
+    shot: usize,
+    cam: &PinholeCamera,
+    board: &CheckerboardSpec,
+    image: &GrayF32,
+    cloud: &PointCloud,
+    cam_det: &Detection,
+    nominal: Option<&Pose3>,
+    options: &CheckerboardOptions,
+) -> Result<ShotAnalysis, CheckerboardError> {
+    let firing = options
+        .firing
+        .ok_or(CheckerboardError::PanelNeedsRings { shot })?;
+    let nominal = nominal.ok_or(CheckerboardError::PanelNeedsNominal { shot })?;
+    let (places, camera_cue) = rank_placements(image, cam_det, board);
+    if places.is_empty() {
+        return Err(CheckerboardError::NoPlacement {
+            shot,
+            modality: "camera",
+            cols: board.inner_cols,
+            rows: board.inner_rows,
+        });
+    }
+    let s = board.square_m;
+    let mut tried: Vec<(f64, (f64, f64), Vec<Correspondence>, PanelFit)> = Vec::new();
+    let mut last_error = None;
+    for placement in &places {
+        let placed: Vec<((i32, i32), Point2<f64>)> = cam_det
+            .corners
+            .iter()
+            .map(|c| (placement.map(c.grid), c.pixel))
+            .collect();
+        let object: Vec<Point3<f64>> = placed
+            .iter()
+            .map(|((i, j), _)| Point3::new(*i as f64 * s, *j as f64 * s, 0.0))
+            .collect();
+        let pixels: Vec<Point2<f64>> = placed.iter().map(|(_, uv)| *uv).collect();
+        let camera_from_board = match solve_pnp(cam, &object, &pixels) {
+            Ok(sol) => sol.camera_from_object,
+            Err(e) => {
+                last_error = Some(e.into());
+                continue;
+            }
+        };
+        let predicted = nominal.inverse() * camera_from_board;
+        let fit = match fit_panel(
+            cloud,
+            &predicted,
+            board.panel_outline(),
+            &firing,
+            options.seed,
+        ) {
+            Ok(f) => f,
+            Err(source) => {
+                last_error = Some(CheckerboardError::Panel { shot, source });
+                continue;
+            }
+        };
+        let extrinsic = camera_from_board * fit.lidar_from_board.inverse();
+        let rot = rotation_error_deg(&extrinsic.rotation, &nominal.rotation);
+        let trans = (extrinsic.translation.vector - nominal.translation.vector).norm();
+        let correspondences = placed
+            .iter()
+            .zip(&object)
+            .map(|(((i, j), uv), b)| Correspondence {
+                board: (*i as usize, *j as usize),
+                lidar_xyz: fit.lidar_from_board * b,
+                pixel: *uv,
+            })
+            .collect();
+        tried.push((
+            (rot / 20.0).max(trans / 0.25),
+            (rot, trans),
+            correspondences,
+            fit,
+        ));
+    }
+    tried.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut tried = tried.into_iter();
+    let Some((distance, gap, correspondences, fit)) = tried.next() else {
+        return Err(last_error.unwrap_or(CheckerboardError::NoBoardPlane { shot, points: 0 }));
+    };
+    if distance > 1.0 {
+        return Err(CheckerboardError::FarFromNominal {
+            shot,
+            rotation_deg: gap.0,
+            translation_m: gap.1,
+        });
+    }
+    Ok(ShotAnalysis {
+        camera_corners: cam_det.corners.len(),
+        lidar_corners: 0,
+        matched: 0,
+        correspondences,
+        missing: Vec::new(),
+        unmatched_lidar: 0,
+        camera_cue: if places.len() > 1 {
+            PlacementCue::NominalExtrinsic
+        } else {
+            camera_cue
+        },
+        lidar_cue: PlacementCue::Unique,
+        plane: fit.plane,
+        board_points: fit.plane_points,
+        measured_square_m: f64::NAN,
+        pattern: None,
+        board_pose: None,
+        panel: Some(fit),
+        alternatives: tried.filter(|t| t.0 <= 1.0).map(|(_, _, c, _)| c).collect(),
+        lidar_method: LidarCorners::Panel,
+    })
 }
 
 /// One pair of placements tried: its analysis, and how far its extrinsic is from nominal
@@ -833,6 +991,8 @@ impl ShotContext<'_> {
                     measured_square_m: lidar.measured_square_m,
                     pattern: lidar.pattern,
                     board_pose: lidar.pose_fit,
+                    panel: None,
+                    alternatives: Vec::new(),
                     lidar_method: if lidar.pose_fit.is_some() {
                         self.options.lidar_corners
                     } else {
@@ -852,23 +1012,52 @@ impl ShotContext<'_> {
     }
 }
 
+/// A shot left out of the joint solve, and why.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DroppedShot {
+    pub shot: usize,
+    pub reason: String,
+}
+
 /// The calibration over all shots.
 #[derive(Debug, Clone)]
 pub struct CheckerboardCalibration {
     pub camera_from_lidar: Pose3,
-    /// Per shot: (mean, RMS) reprojection error of its matched corners, pixels.
+    /// Per shot given (dropped ones too): (mean, RMS) reprojection error of its
+    /// correspondences under the final extrinsic, pixels.
     pub per_shot_px: Vec<(f64, f64)>,
     pub mean_px: f64,
     pub rms_px: f64,
     pub corners_used: usize,
+    /// The shots in the solve, by index.
+    pub shots_used: Vec<usize>,
+    /// Shots whose board fit disagreed with the others, left out.
+    pub dropped: Vec<DroppedShot>,
+    /// One-sigma uncertainty of the extrinsic, from a jackknife over the shots (leave one
+    /// out): rotation about the camera's x, y, z (degrees) and translation along them
+    /// (metres). `None` with fewer than 3 shots.
+    pub sigma_rotation_deg: Option<[f64; 3]>,
+    pub sigma_translation_m: Option<[f64; 3]>,
 }
 
-/// Solves the extrinsic from the shots' correspondences jointly (EPnP, then LM).
-pub fn solve(
+/// A shot is inconsistent when its RMS is this many times the median shot's, and above
+/// [`INCONSISTENT_MIN_PX`]: corner detections are good to a fraction of a pixel, so a shot
+/// far above the rest has a misread board (a wrong panel edge, a misplaced grid).
+const INCONSISTENT_FACTOR: f64 = 3.0;
+const INCONSISTENT_MIN_PX: f64 = 2.0;
+
+/// The chosen correspondence sets of the `used` shots.
+fn sets<'a>(chosen: &[&'a [Correspondence]], used: &[usize]) -> Vec<&'a [Correspondence]> {
+    used.iter().map(|&k| chosen[k]).collect()
+}
+
+/// Solves one extrinsic from the chosen correspondences of `used` shots.
+fn solve_joint(
     cam: &PinholeCamera,
-    shots: &[ShotAnalysis],
-) -> Result<CheckerboardCalibration, CheckerboardError> {
-    let all: Vec<&Correspondence> = shots.iter().flat_map(|s| &s.correspondences).collect();
+    sets: &[&[Correspondence]],
+    start: Option<&Pose3>,
+) -> Result<Pose3, CheckerboardError> {
+    let all: Vec<&Correspondence> = sets.iter().flat_map(|s| s.iter()).collect();
     if all.len() < 4 {
         return Err(CheckerboardError::TooFewMatches {
             shot: None,
@@ -877,24 +1066,126 @@ pub fn solve(
     }
     let object: Vec<Point3<f64>> = all.iter().map(|c| c.lidar_xyz).collect();
     let pixels: Vec<Point2<f64>> = all.iter().map(|c| c.pixel).collect();
-    let sol = solve_pnp(cam, &object, &pixels)?;
-    let per_shot_px = shots
-        .iter()
-        .map(|s| {
-            let object: Vec<_> = s.correspondences.iter().map(|c| c.lidar_xyz).collect();
-            let pixels: Vec<_> = s.correspondences.iter().map(|c| c.pixel).collect();
-            let e = reprojection_errors(cam, &sol.camera_from_object, &object, &pixels);
-            let mean = e.iter().sum::<f64>() / e.len().max(1) as f64;
-            (mean, rms(e.iter().copied()))
-        })
+    if let Some(start) = start
+        && let Ok(sol) = refine_pose(cam, &object, &pixels, start)
+    {
+        return Ok(sol.camera_from_object);
+    }
+    Ok(solve_pnp(cam, &object, &pixels)?.camera_from_object)
+}
+
+fn shot_errors(cam: &PinholeCamera, pose: &Pose3, set: &[Correspondence]) -> (f64, f64) {
+    let object: Vec<_> = set.iter().map(|c| c.lidar_xyz).collect();
+    let pixels: Vec<_> = set.iter().map(|c| c.pixel).collect();
+    let e = reprojection_errors(cam, pose, &object, &pixels);
+    let mean = e.iter().sum::<f64>() / e.len().max(1) as f64;
+    (mean, rms(e.iter().copied()))
+}
+
+/// Solves the extrinsic from the shots' correspondences jointly (EPnP, then LM): every shot
+/// constrains the same rigid mounting. With several shots it then
+/// - picks, for a shot whose camera grid has several placements the image cannot tell apart,
+///   the one the joint solution agrees with best;
+/// - drops a shot whose RMS is more than 3 times the median shot's (and above 2 px), worst
+///   first, re-solving each time, and says which and why;
+/// - gives each axis's one-sigma uncertainty by a jackknife over the shots, which counts the
+///   errors shared by a shot's corners (its board fit) as the one error they are.
+pub fn solve(
+    cam: &PinholeCamera,
+    shots: &[ShotAnalysis],
+) -> Result<CheckerboardCalibration, CheckerboardError> {
+    let mut chosen: Vec<&[Correspondence]> =
+        shots.iter().map(|s| s.correspondences.as_slice()).collect();
+    let mut used: Vec<usize> = (0..shots.len()).collect();
+    let mut dropped = Vec::new();
+    let mut pose = solve_joint(cam, &sets(&chosen, &used), None)?;
+    if shots.len() > 1 {
+        for _ in 0..2 {
+            let mut changed = false;
+            for (k, s) in shots.iter().enumerate() {
+                for alt in &s.alternatives {
+                    if shot_errors(cam, &pose, alt).1 < shot_errors(cam, &pose, chosen[k]).1 {
+                        chosen[k] = alt.as_slice();
+                        changed = true;
+                    }
+                }
+            }
+            if !changed {
+                break;
+            }
+            pose = solve_joint(cam, &sets(&chosen, &used), Some(&pose))?;
+        }
+    }
+    while used.len() >= 3 {
+        let rms_of: Vec<(usize, f64)> = used
+            .iter()
+            .map(|&k| (k, shot_errors(cam, &pose, chosen[k]).1))
+            .collect();
+        let mut sorted: Vec<f64> = rms_of.iter().map(|r| r.1).collect();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        let (worst, worst_rms) = rms_of
+            .iter()
+            .copied()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("at least 3 shots");
+        if worst_rms <= (INCONSISTENT_FACTOR * median).max(INCONSISTENT_MIN_PX) {
+            break;
+        }
+        dropped.push(DroppedShot {
+            shot: worst,
+            reason: format!(
+                "its corners reproject with {worst_rms:.2} px RMS under the joint extrinsic, {:.1} times the median shot's {median:.2} px: its board fit disagrees with the other shots",
+                worst_rms / median.max(1e-12)
+            ),
+        });
+        used.retain(|&k| k != worst);
+        pose = solve_joint(cam, &sets(&chosen, &used), Some(&pose))?;
+    }
+    let (sigma_rotation_deg, sigma_translation_m) = if used.len() >= 3 {
+        let n = used.len() as f64;
+        let mut rot = Vec::new();
+        let mut trans = Vec::new();
+        for &leave in &used {
+            let rest: Vec<usize> = used.iter().copied().filter(|&k| k != leave).collect();
+            let p = solve_joint(cam, &sets(&chosen, &rest), Some(&pose))?;
+            rot.push((p.rotation * pose.rotation.inverse()).scaled_axis());
+            trans.push(p.translation.vector - pose.translation.vector);
+        }
+        let spread = |v: &[nalgebra::Vector3<f64>]| -> [f64; 3] {
+            let mean = v.iter().sum::<nalgebra::Vector3<f64>>() / n;
+            let mut out = [0.0; 3];
+            for (a, o) in out.iter_mut().enumerate() {
+                let ss: f64 = v.iter().map(|x| (x[a] - mean[a]).powi(2)).sum();
+                *o = ((n - 1.0) / n * ss).sqrt();
+            }
+            out
+        };
+        let r = spread(&rot);
+        (
+            Some([r[0].to_degrees(), r[1].to_degrees(), r[2].to_degrees()]),
+            Some(spread(&trans)),
+        )
+    } else {
+        (None, None)
+    };
+    let per_shot_px = (0..shots.len())
+        .map(|k| shot_errors(cam, &pose, chosen[k]))
         .collect();
-    let e = reprojection_errors(cam, &sol.camera_from_object, &object, &pixels);
+    let all: Vec<Correspondence> = used.iter().flat_map(|&k| chosen[k].to_vec()).collect();
+    let object: Vec<Point3<f64>> = all.iter().map(|c| c.lidar_xyz).collect();
+    let pixels: Vec<Point2<f64>> = all.iter().map(|c| c.pixel).collect();
+    let e = reprojection_errors(cam, &pose, &object, &pixels);
     Ok(CheckerboardCalibration {
-        camera_from_lidar: sol.camera_from_object,
+        camera_from_lidar: pose,
         per_shot_px,
-        mean_px: e.iter().sum::<f64>() / e.len() as f64,
+        mean_px: e.iter().sum::<f64>() / e.len().max(1) as f64,
         rms_px: rms(e.iter().copied()),
         corners_used: all.len(),
+        shots_used: used,
+        dropped,
+        sigma_rotation_deg,
+        sigma_translation_m,
     })
 }
 
@@ -961,6 +1252,8 @@ mod tests {
             measured_square_m: 0.05,
             pattern: None,
             board_pose: None,
+            panel: None,
+            alternatives: Vec::new(),
             lidar_method: LidarCorners::Lifted,
         };
         let err = solve(&cam, &[shot(3)]).unwrap_err();

@@ -395,7 +395,7 @@ pub fn run_calibrate_checkerboard(
     clouds: Vec<String>,
     images: Vec<PathBuf>,
     window: Option<f64>,
-    lidar_corners: LidarCorners,
+    lidar_corners: Option<LidarCorners>,
     out: Option<PathBuf>,
     json: bool,
 ) -> Result<()> {
@@ -465,9 +465,15 @@ pub fn run_calibrate_checkerboard(
         let outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
         refuse_overlap(&inputs, &outputs)?;
     }
-    let mut options = CheckerboardOptions::new(lidar.model.default_projection());
-    options.lidar_corners = lidar_corners;
+    let mut options = CheckerboardOptions::for_model(lidar.model);
+    if let Some(method) = lidar_corners {
+        options.lidar_corners = method;
+    }
+    // With several shots, a shot that cannot be read is left out (and said so); one shot
+    // alone must be read.
     let mut analyses = Vec::new();
+    let mut analysed_shots: Vec<usize> = Vec::new();
+    let mut unreadable: Vec<lidarcam::calib::checkerboard::DroppedShot> = Vec::new();
     let mut loaded = Vec::new();
     for (k, shot) in shots.iter().enumerate() {
         let mut cloud = PointCloud::default();
@@ -484,7 +490,7 @@ pub fn run_calibrate_checkerboard(
         };
         // The LiDAR's corners are found in an intensity image: a cloud without intensities
         // has nothing to find them in (said here, not as an "unusable image" later).
-        if cloud.intensity.is_none() {
+        if cloud.intensity.is_none() && options.lidar_corners != LidarCorners::Panel {
             return Err(anyhow!(
                 "shot {k} ({}): the cloud has no intensity field; the LiDAR's corners are found in its intensity image",
                 names()
@@ -521,18 +527,54 @@ pub fn run_calibrate_checkerboard(
                 cam.height
             ));
         }
-        let analysis = analyse_shot(k, &cam, &board, &gray, &cloud, nominal.as_ref(), &options)
-            .map_err(|e| {
-                anyhow!(
+        match analyse_shot(k, &cam, &board, &gray, &cloud, nominal.as_ref(), &options) {
+            Ok(analysis) => {
+                analyses.push(analysis);
+                analysed_shots.push(k);
+                loaded.push((cloud, rgb));
+            }
+            Err(e) if shots.len() > 1 => {
+                unreadable.push(lidarcam::calib::checkerboard::DroppedShot {
+                    shot: k,
+                    reason: format!(
+                        "{e} (cloud {}, image {})",
+                        shot.clouds[0].display(),
+                        shot.image.display()
+                    ),
+                })
+            }
+            Err(e) => {
+                return Err(anyhow!(
                     "{e} (cloud {}, image {})",
                     shot.clouds[0].display(),
                     shot.image.display()
-                )
-            })?;
-        analyses.push(analysis);
-        loaded.push((cloud, rgb));
+                ));
+            }
+        }
     }
-    let calib = solve(&cam, &analyses)?;
+    if analyses.is_empty() {
+        return Err(anyhow!(
+            "no shot could be used:\n{}",
+            unreadable
+                .iter()
+                .map(|d| format!("  {}", d.reason))
+                .collect::<Vec<_>>()
+                .join("\n")
+        ));
+    }
+    let mut calib = solve(&cam, &analyses)?;
+    // Shot numbers as given, not as analysed.
+    calib.shots_used = calib
+        .shots_used
+        .iter()
+        .map(|&i| analysed_shots[i])
+        .collect();
+    for d in &mut calib.dropped {
+        d.shot = analysed_shots[d.shot];
+    }
+    let mut dropped = unreadable;
+    dropped.extend(calib.dropped.iter().cloned());
+    dropped.sort_by_key(|d| d.shot);
     let seconds = start.elapsed().as_secs_f64();
     let pose = calib.camera_from_lidar;
 
@@ -542,7 +584,7 @@ pub fn run_calibrate_checkerboard(
         l.calibration = Some(Lidar3dCalibration {
             camera: cam_spec.name.clone(),
             camera_from_lidar: PoseRecord::from(&pose),
-            shots_used: analyses.len(),
+            shots_used: calib.shots_used.len(),
             corners_used: calib.corners_used,
             reprojection_rms_px: calib.rms_px,
         });
@@ -551,7 +593,7 @@ pub fn run_calibrate_checkerboard(
         &out,
         &format!(
             "Calibrated by `lidarcam calibrate checkerboard` from {} shot(s); camera_from_lidar is in [lidar3d.calibration].",
-            analyses.len()
+            calib.shots_used.len()
         ),
     )?;
     let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
@@ -602,8 +644,20 @@ pub fn run_calibrate_checkerboard(
         let shots_json: Vec<serde_json::Value> = analyses
             .iter()
             .zip(&calib.per_shot_px)
-            .map(|(a, (mean, rms))| {
+            .zip(&analysed_shots)
+            .map(|((a, (mean, rms)), k)| {
+                let used = calib.shots_used.contains(k);
                 serde_json::json!({
+                    "shot": k,
+                    "used": used,
+                    "panel": a.panel.map(|p| serde_json::json!({
+                        "rings": p.rings,
+                        "edge_points": p.edge_points,
+                        "edge_rms_mm": p.edge_rms_m * 1e3,
+                        "plane_rms_mm": p.plane_rms_m * 1e3,
+                        "plane_points": p.plane_points,
+                        "ends_per_side": p.ends_per_side,
+                    })),
                     "camera_corners": a.camera_corners,
                     "lidar_corners": a.lidar_corners,
                     "matched": a.matched,
@@ -629,6 +683,10 @@ pub fn run_calibrate_checkerboard(
             "reprojection_mean_px": calib.mean_px,
             "reprojection_rms_px": calib.rms_px,
             "corners_used": calib.corners_used,
+            "shots_used": calib.shots_used,
+            "dropped": dropped,
+            "sigma_rotation_deg": calib.sigma_rotation_deg,
+            "sigma_translation_m": calib.sigma_translation_m,
             "seconds": seconds,
             "rig": out,
             "coloured_clouds": coloured_files,
@@ -646,16 +704,29 @@ pub fn run_calibrate_checkerboard(
         }
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!("shot  camera corners  LiDAR corners  matched  missing  used  mean px  RMS px");
-        for (k, (a, (mean, rms))) in analyses.iter().zip(&calib.per_shot_px).enumerate() {
+        println!(
+            "shot  camera corners  LiDAR corners  matched  missing  used  mean px  RMS px  panel edge RMS"
+        );
+        for ((a, (mean, rms)), k) in analyses.iter().zip(&calib.per_shot_px).zip(&analysed_shots) {
+            let flag = if calib.shots_used.contains(k) {
+                ""
+            } else {
+                "  (dropped)"
+            };
+            let panel = a
+                .panel
+                .map_or("-".to_string(), |p| format!("{:.1} mm", p.edge_rms_m * 1e3));
             println!(
-                "{k:>4}  {:>14}  {:>13}  {:>7}  {:>7}  {:>4}  {mean:>7.3}  {rms:>6.3}",
+                "{k:>4}  {:>14}  {:>13}  {:>7}  {:>7}  {:>4}  {mean:>7.3}  {rms:>6.3}  {panel:>14}{flag}",
                 a.camera_corners,
                 a.lidar_corners,
                 a.matched,
                 a.missing.len(),
                 a.correspondences.len()
             );
+        }
+        for d in &dropped {
+            println!("shot {} left out: {}", d.shot, d.reason);
         }
         let r = PoseRecord::from(&pose);
         println!(
@@ -672,6 +743,18 @@ pub fn run_calibrate_checkerboard(
             "{} corners, reprojection mean {:.3} px, RMS {:.3} px; {seconds:.2} s",
             calib.corners_used, calib.mean_px, calib.rms_px
         );
+        if let (Some(r), Some(t)) = (calib.sigma_rotation_deg, calib.sigma_translation_m) {
+            println!(
+                "one sigma (jackknife over {} shots): rotation [{:.3}, {:.3}, {:.3}] deg, translation [{:.2}, {:.2}, {:.2}] cm about/along the camera's x, y, z",
+                calib.shots_used.len(),
+                r[0],
+                r[1],
+                r[2],
+                t[0] * 100.0,
+                t[1] * 100.0,
+                t[2] * 100.0
+            );
+        }
         if let Some((rot, trans, heldout)) = truth_errors {
             print!("against the truth: rotation {rot:.3} deg, translation {trans:.2} cm");
             if let Some((mean, rms, n)) = heldout {

@@ -11,6 +11,7 @@
 //! (see [`crate::pointcloud`]).
 
 pub mod board;
+pub mod panel;
 
 use image::{ImageBuffer, Luma};
 use nalgebra::{Point2, Unit, Vector3};
@@ -32,6 +33,115 @@ pub enum Lidar3dModel {
     #[value(name = "spinning-128")]
     #[serde(rename = "spinning-128")]
     Spinning128,
+    /// Velodyne VLP-16 (Puck): 16 beams 2 degrees apart over -15..+15 degrees, 10 Hz.
+    #[value(name = "vlp-16")]
+    #[serde(rename = "vlp-16")]
+    Vlp16,
+    /// Velodyne VLP-32C (Ultra Puck): 32 beams over -25..+15 degrees, dense near the horizon.
+    #[value(name = "vlp-32c")]
+    #[serde(rename = "vlp-32c")]
+    Vlp32c,
+    /// Ouster OS1-64 (uniform beam spacing): 64 beams over -22.5..+22.5 degrees, 1024
+    /// columns at 10 Hz.
+    #[value(name = "os1-64")]
+    #[serde(rename = "os1-64")]
+    Os1_64,
+}
+
+/// How a spinning LiDAR fires: its beams' elevations in firing order and their firing times.
+///
+/// Figures from the vendors' manuals: the VLP-16 fires its 16 lasers one every 2.304 us, then
+/// recharges, a 55.296 us cycle (0.2 degrees at 600 rpm); the VLP-32C fires its 32 in pairs,
+/// 16 firings 2.304 us apart in the same 55.296 us cycle; an OS1-64 fires all 64 beams of a
+/// column at once, 1024 columns per revolution at 10 Hz (97.66 us, 0.35 degrees).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FiringPattern {
+    /// Elevation of each laser (degrees), in the order of its laser id.
+    pub elevations_deg: &'static [f64],
+    /// Lasers fired together, in laser-id order, and the time between two firings within a
+    /// cycle (seconds): laser `l` fires `(l / lasers_per_firing) * firing_interval_s` into
+    /// its cycle.
+    pub lasers_per_firing: usize,
+    pub firing_interval_s: f64,
+    /// One firing cycle (one azimuth column), seconds.
+    pub cycle_s: f64,
+    /// Revolutions per second.
+    pub rate_hz: f64,
+    /// Range noise, one sigma, metres.
+    pub range_sigma_m: f64,
+    /// Nearest return, metres.
+    pub min_range_m: f64,
+    /// Ring 0 is the top beam (ouster-ros) rather than the bottom one (velodyne_pointcloud).
+    pub rings_from_top: bool,
+}
+
+impl FiringPattern {
+    /// When laser `laser` fires within its cycle, seconds.
+    pub fn firing_offset_s(&self, laser: usize) -> f64 {
+        (laser / self.lasers_per_firing.max(1)) as f64 * self.firing_interval_s
+    }
+
+    /// Columns (firing cycles) per revolution.
+    pub fn columns(&self) -> usize {
+        (1.0 / (self.rate_hz * self.cycle_s)).round() as usize
+    }
+
+    /// Azimuth between two columns, radians.
+    pub fn azimuth_step(&self) -> f64 {
+        std::f64::consts::TAU / self.columns() as f64
+    }
+
+    /// Each laser's ring number as the drivers publish it: velodyne_pointcloud numbers rings
+    /// by elevation from the lowest (ring 0), ouster-ros by beam from the top.
+    pub fn rings(&self) -> Vec<u16> {
+        let mut order: Vec<usize> = (0..self.elevations_deg.len()).collect();
+        order.sort_by(|&a, &b| self.elevations_deg[a].total_cmp(&self.elevations_deg[b]));
+        if self.rings_from_top {
+            order.reverse();
+        }
+        let mut ring = vec![0u16; order.len()];
+        for (r, &laser) in order.iter().enumerate() {
+            ring[laser] = r as u16;
+        }
+        ring
+    }
+}
+
+/// VLP-16 elevations by laser id (VLP-16 user manual, table 9-1).
+const VLP16_ELEVATIONS: [f64; 16] = [
+    -15.0, 1.0, -13.0, 3.0, -11.0, 5.0, -9.0, 7.0, -7.0, 9.0, -5.0, 11.0, -3.0, 13.0, -1.0, 15.0,
+];
+
+/// VLP-32C elevations by laser id (VLP-32C user manual, table 9-2).
+const VLP32C_ELEVATIONS: [f64; 32] = [
+    -25.0, -1.0, -1.667, -15.639, -11.31, 0.0, -0.667, -8.843, -7.254, 0.333, -0.333, -6.148,
+    -5.333, 1.333, 0.667, -4.0, -4.667, 1.667, 1.0, -3.667, -3.333, 3.333, 2.333, -2.667, -3.0,
+    7.0, 4.667, -2.333, -2.0, 15.0, 10.333, -1.333,
+];
+
+/// OS1-64 (uniform beam spacing) elevations, top beam first, as ouster's beam_intrinsics.
+const OS1_64_ELEVATIONS: [f64; 64] = {
+    let mut e = [0.0; 64];
+    let mut k = 0;
+    while k < 64 {
+        e[k] = 22.5 - 45.0 * k as f64 / 63.0;
+        k += 1;
+    }
+    e
+};
+
+/// Evenly spread beams of the generic spinning models.
+const SPINNING32_ELEVATIONS: [f64; 32] = even_elevations::<32>();
+const SPINNING128_ELEVATIONS: [f64; 128] = even_elevations::<128>();
+
+const fn even_elevations<const N: usize>() -> [f64; N] {
+    let mut e = [0.0; N];
+    let mut k = 0;
+    while k < N {
+        e[k] = -25.0 + 40.0 * k as f64 / (N - 1) as f64;
+        k += 1;
+    }
+    e
 }
 
 impl Lidar3dModel {
@@ -40,17 +150,87 @@ impl Lidar3dModel {
             Lidar3dModel::Avia => "avia",
             Lidar3dModel::Spinning32 => "spinning-32",
             Lidar3dModel::Spinning128 => "spinning-128",
+            Lidar3dModel::Vlp16 => "vlp-16",
+            Lidar3dModel::Vlp32c => "vlp-32c",
+            Lidar3dModel::Os1_64 => "os1-64",
+        }
+    }
+
+    /// How a spinning model fires; `None` for the Avia's rosette.
+    pub fn firing(self) -> Option<FiringPattern> {
+        let velodyne = |elevations_deg: &'static [f64], lasers_per_firing: usize| {
+            FiringPattern {
+                elevations_deg,
+                lasers_per_firing,
+                firing_interval_s: 2.304e-6,
+                cycle_s: 55.296e-6,
+                rate_hz: 10.0,
+                // VLP datasheets: +-3 cm typical accuracy.
+                range_sigma_m: 0.015,
+                min_range_m: 0.5,
+                rings_from_top: false,
+            }
+        };
+        Some(match self {
+            Lidar3dModel::Avia => return None,
+            Lidar3dModel::Spinning32 | Lidar3dModel::Spinning128 => FiringPattern {
+                elevations_deg: if self == Lidar3dModel::Spinning32 {
+                    &SPINNING32_ELEVATIONS
+                } else {
+                    &SPINNING128_ELEVATIONS
+                },
+                // All beams of a column at once, 1800 columns per revolution.
+                lasers_per_firing: usize::MAX,
+                firing_interval_s: 0.0,
+                cycle_s: 0.1 / 1800.0,
+                rate_hz: 10.0,
+                range_sigma_m: 0.015,
+                min_range_m: 0.5,
+                rings_from_top: false,
+            },
+            Lidar3dModel::Vlp16 => velodyne(&VLP16_ELEVATIONS, 1),
+            Lidar3dModel::Vlp32c => velodyne(&VLP32C_ELEVATIONS, 2),
+            Lidar3dModel::Os1_64 => FiringPattern {
+                elevations_deg: &OS1_64_ELEVATIONS,
+                lasers_per_firing: usize::MAX,
+                firing_interval_s: 0.0,
+                cycle_s: 0.1 / 1024.0,
+                rate_hz: 10.0,
+                // OS1 datasheet: +-3 cm (1-20 m), about 1.5 cm one sigma.
+                range_sigma_m: 0.015,
+                min_range_m: 0.3,
+                rings_from_top: true,
+            },
+        })
+    }
+
+    /// Whether the model's rings are too far apart to resolve a calibration board's squares
+    /// at the usual 2.5-7 m (2 degrees and more between beams at the board): its board pose
+    /// then comes from the panel's outline (see [`crate::lidar3d::panel`]).
+    pub fn sparse_rings(self) -> bool {
+        matches!(self, Lidar3dModel::Vlp16)
+    }
+
+    /// The model's field in elevation, degrees (lowest, highest).
+    pub fn elevation_range_deg(self) -> (f64, f64) {
+        match self.firing() {
+            None => (-38.6, 38.6),
+            Some(f) => f
+                .elevations_deg
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(lo, hi), &e| (lo.min(e), hi.max(e))),
         }
     }
 
     /// The default projection window: the whole field of view for the Avia; for spinning
     /// LiDARs the front 90 degrees (a 360-degree image at 600 px wide would give the board a
-    /// few pixels), at the same 600x600 size.
+    /// few pixels), at the same 600x600 size, over the model's elevations.
     pub fn default_projection(self) -> SphericalProjection {
         match self {
             Lidar3dModel::Avia => SphericalProjection::new(600, 600, 35.2, 38.6, 0.0),
-            Lidar3dModel::Spinning32 | Lidar3dModel::Spinning128 => {
-                SphericalProjection::new(600, 600, 45.0, 20.0, -5.0)
+            _ => {
+                let (lo, hi) = self.elevation_range_deg();
+                SphericalProjection::new(600, 600, 45.0, 0.5 * (hi - lo), 0.5 * (hi + lo))
             }
         }
     }

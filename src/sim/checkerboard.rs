@@ -62,6 +62,13 @@ pub struct CheckerboardSimConfig {
     /// The 3D LiDAR's nominal mounting (default 10 cm ahead of the axle, 90 cm up); the true
     /// one is up to 2 cm and 2 degrees off it.
     pub lidar_nominal: Option<Pose3>,
+    /// The board's turn about its normal, degrees: its size drawn from this range, its sign
+    /// at random. Default (`None`) up to 9.7 either way; a board for a sparse LiDAR is turned
+    /// 20 to 45 so that its rings cut every edge of the panel.
+    pub roll_deg: Option<(f64, f64)>,
+    /// Place the board anew until no furniture hides any part of it from either sensor.
+    /// Default false (the recorded figures' shots).
+    pub clear_view: bool,
 }
 
 impl CheckerboardSimConfig {
@@ -80,7 +87,29 @@ impl CheckerboardSimConfig {
             lens: LensModel::PlumbBob,
             camera: None,
             lidar_nominal: None,
+            roll_deg: None,
+            clear_view: false,
         }
+    }
+
+    /// A session for a sparse spinning LiDAR as users shoot it: a 6 x 8 inner-corner board of
+    /// 100 mm squares (20 mm printed margin) on a 1000 x 800 mm panel, the print 10 mm off
+    /// the panel's centre, 2.5 to 6 m away, turned 20 to 45 degrees about its normal.
+    pub fn panel_session(model: Lidar3dModel, seed: u64) -> Self {
+        let mut c = Self::new(model, seed);
+        c.board = CheckerboardSpec {
+            inner_cols: 8,
+            inner_rows: 6,
+            square_m: 0.1,
+            margin_m: 0.02,
+            board_width_m: Some(1.0),
+            board_height_m: Some(0.8),
+            pattern_offset_m: [0.01, 0.0],
+        };
+        c.distance_m = (2.5, 6.0);
+        c.roll_deg = Some((20.0, 45.0));
+        c.clear_view = true;
+        c
     }
 }
 
@@ -266,6 +295,7 @@ fn board_pose(
     board: &CheckerboardSpec,
     camera: &Pose3,
     distance_m: (f64, f64),
+    roll_deg: Option<(f64, f64)>,
     rng: &mut impl Rng,
 ) -> Pose3 {
     let d = rng.random_range(distance_m.0..distance_m.1);
@@ -276,7 +306,19 @@ fn board_pose(
     );
     let yaw = Rotation3::from_axis_angle(&Vector3::z_axis(), rng.random_range(-0.52..0.52));
     let pitch = Rotation3::from_axis_angle(&Vector3::y_axis(), rng.random_range(-0.26..0.26));
-    let roll = Rotation3::from_axis_angle(&Vector3::x_axis(), rng.random_range(-0.17..0.17));
+    let roll_rad = match roll_deg {
+        None => rng.random_range(-0.17..0.17),
+        Some((lo, hi)) => {
+            let size = if hi > lo {
+                rng.random_range(lo..hi)
+            } else {
+                lo
+            };
+            let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+            sign * size.to_radians()
+        }
+    };
+    let roll = Rotation3::from_axis_angle(&Vector3::x_axis(), roll_rad);
     let r = yaw * pitch * roll * facing_board_rotation();
     let s = board.square_m;
     let local_centre = Vector3::new(
@@ -290,12 +332,9 @@ fn board_pose(
     )
 }
 
-/// The board's outer corners (margin included), in board coordinates.
+/// The board's outer corners (the panel's, or the print's margin), in board coordinates.
 fn outline(board: &CheckerboardSpec) -> [Point3<f64>; 4] {
-    let (s, m) = (board.square_m, board.margin_m);
-    let (x0, y0) = (-s - m, -s - m);
-    let x1 = board.inner_cols as f64 * s + m;
-    let y1 = board.inner_rows as f64 * s + m;
+    let [x0, y0, x1, y1] = board.panel_outline();
     [
         Point3::new(x0, y0, 0.0),
         Point3::new(x1, y0, 0.0),
@@ -312,7 +351,10 @@ pub fn in_lidar_view(model: Lidar3dModel, dir: &Vector3<f64>) -> bool {
         Lidar3dModel::Avia => {
             (az / 35.2f64.to_radians()).powi(2) + (el / 38.6f64.to_radians()).powi(2) < 0.98
         }
-        _ => (-25f64.to_radians()..15f64.to_radians()).contains(&el),
+        _ => {
+            let (lo, hi) = model.elevation_range_deg();
+            (lo.to_radians()..hi.to_radians()).contains(&el)
+        }
     }
 }
 
@@ -351,87 +393,129 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
     let lidar_from_base = base_from_lidar.inverse();
     // Board pose: retried until the whole board is in both views (or, at the border, until
     // 20-40% of its corners leave one of the views).
-    let base_from_board = loop {
-        let mut pose = board_pose(&board, &base_from_camera, config.distance_m, &mut rng);
-        let in_views = |pose: &Pose3| -> (bool, f64) {
-            let all_in = outline(&board).iter().all(|c| {
-                let pc = camera_from_base * (pose * c);
-                let pl = lidar_from_base * (pose * c);
-                cam.project(&pc).is_some_and(|uv| cam.contains(&uv, 20.0))
-                    && in_lidar_view(config.model, &pl.coords)
-                    && projection.pixel_of(&pl.coords).is_some()
-            });
-            let n = board.inner_cols * board.inner_rows;
-            let (mut out_cam, mut out_lidar) = (0, 0);
-            for k in 0..n {
-                let c = Point3::new(
-                    (k % board.inner_cols) as f64 * board.square_m,
-                    (k / board.inner_cols) as f64 * board.square_m,
-                    0.0,
-                );
-                let pc = camera_from_base * (pose * c);
-                let pl = lidar_from_base * (pose * c);
-                if !cam.project(&pc).is_some_and(|uv| cam.contains(&uv, 0.0)) {
-                    out_cam += 1;
-                }
-                if !(in_lidar_view(config.model, &pl.coords)
-                    && projection.pixel_of(&pl.coords).is_some())
-                {
-                    out_lidar += 1;
-                }
-            }
-            let outside = out_cam.max(out_lidar);
-            (all_in, outside as f64 / n as f64)
-        };
-        if config.at_border {
-            // Slide until 20-40% of the corners are out of one view.
-            let mut placed = None;
-            for step in 0..400 {
-                let mut p = pose;
-                match config.model {
-                    Lidar3dModel::Avia => p.translation.vector.z += step as f64 * 0.01,
-                    _ => p.translation.vector.y += step as f64 * 0.01,
-                }
-                let (_, out) = in_views(&p);
-                if out >= 0.2 {
-                    if out <= 0.4 {
-                        placed = Some(p);
+    let (base_from_board, mut scene, board_polygon) = loop {
+        let base_from_board = loop {
+            let mut pose = board_pose(
+                &board,
+                &base_from_camera,
+                config.distance_m,
+                config.roll_deg,
+                &mut rng,
+            );
+            let in_views = |pose: &Pose3| -> (bool, f64) {
+                let all_in = outline(&board).iter().all(|c| {
+                    // The panel stays clear of the floor.
+                    if (pose * c).z < 0.1 {
+                        return false;
                     }
-                    break;
+                    let pc = camera_from_base * (pose * c);
+                    let pl = lidar_from_base * (pose * c);
+                    cam.project(&pc).is_some_and(|uv| cam.contains(&uv, 20.0))
+                        && in_lidar_view(config.model, &pl.coords)
+                        && projection.pixel_of(&pl.coords).is_some()
+                });
+                let n = board.inner_cols * board.inner_rows;
+                let (mut out_cam, mut out_lidar) = (0, 0);
+                for k in 0..n {
+                    let c = Point3::new(
+                        (k % board.inner_cols) as f64 * board.square_m,
+                        (k / board.inner_cols) as f64 * board.square_m,
+                        0.0,
+                    );
+                    let pc = camera_from_base * (pose * c);
+                    let pl = lidar_from_base * (pose * c);
+                    if !cam.project(&pc).is_some_and(|uv| cam.contains(&uv, 0.0)) {
+                        out_cam += 1;
+                    }
+                    if !(in_lidar_view(config.model, &pl.coords)
+                        && projection.pixel_of(&pl.coords).is_some())
+                    {
+                        out_lidar += 1;
+                    }
                 }
+                let outside = out_cam.max(out_lidar);
+                (all_in, outside as f64 / n as f64)
+            };
+            if config.at_border {
+                // Slide until 20-40% of the corners are out of one view.
+                let mut placed = None;
+                for step in 0..400 {
+                    let mut p = pose;
+                    match config.model {
+                        Lidar3dModel::Avia => p.translation.vector.z += step as f64 * 0.01,
+                        _ => p.translation.vector.y += step as f64 * 0.01,
+                    }
+                    let (_, out) = in_views(&p);
+                    if out >= 0.2 {
+                        if out <= 0.4 {
+                            placed = Some(p);
+                        }
+                        break;
+                    }
+                }
+                if let Some(p) = placed {
+                    break p;
+                }
+                continue;
             }
-            if let Some(p) = placed {
-                break p;
+            if in_views(&pose).0 {
+                pose.translation.vector.z = pose.translation.vector.z.max(0.0);
+                break pose;
             }
-            continue;
-        }
-        if in_views(&pose).0 {
-            pose.translation.vector.z = pose.translation.vector.z.max(0.0);
-            break pose;
+        };
+
+        let mut scene = room(&mut rng);
+        let board_material = scene.add_checkerboard(
+            &base_from_board,
+            board.inner_cols,
+            board.inner_rows,
+            board.square_m,
+            board.panel_outline(),
+            light_material(),
+            DARK_ALBEDO,
+            DARK_REFLECTIVITY,
+        );
+        let board_polygon = scene.polygons.len() - 1;
+        debug_assert_eq!(scene.polygons[board_polygon].material, board_material);
+        // With a clear view asked for, furniture in front of the board sends it elsewhere.
+        let hidden = config.clear_view && {
+            let centre = outline(&board)
+                .iter()
+                .fold(Vector3::zeros(), |a, c| a + c.coords)
+                / 4.0;
+            let probes: Vec<Point3<f64>> = outline(&board)
+                .iter()
+                .map(|c| base_from_board * Point3::from(centre + (c.coords - centre) * 0.95))
+                .chain([base_from_board * Point3::from(centre)])
+                .collect();
+            [&base_from_camera, &base_from_lidar].iter().any(|eye| {
+                !sees(
+                    &scene,
+                    board_polygon,
+                    &Point3::from(eye.translation.vector),
+                    &probes,
+                )
+            })
+        };
+        if !hidden {
+            break (base_from_board, scene, board_polygon);
         }
     };
-
-    let mut scene = room(&mut rng);
-    let board_material = scene.add_checkerboard(
-        &base_from_board,
-        board.inner_cols,
-        board.inner_rows,
-        board.square_m,
-        board.margin_m,
-        light_material(),
-        DARK_ALBEDO,
-        DARK_REFLECTIVITY,
-    );
-    let board_polygon = scene.polygons.len() - 1;
-    debug_assert_eq!(scene.polygons[board_polygon].material, board_material);
-    // The stand: a pole behind the board's centre down to a foot on the floor.
+    // The stand: a pole behind the board's centre down to a foot on the floor, far enough
+    // behind that a board pitched 15 degrees forward does not meet it (a large turned panel
+    // reaches further down than a small print).
     let stand = scene.add_material(Material::plain([0.2, 0.2, 0.22], 0.3));
-    let centre = base_from_board
-        * Point3::new(
-            (board.inner_cols - 1) as f64 * board.square_m / 2.0,
-            (board.inner_rows - 1) as f64 * board.square_m / 2.0,
-            0.10,
-        );
+    let pattern_centre = Point3::new(
+        (board.inner_cols - 1) as f64 * board.square_m / 2.0,
+        (board.inner_rows - 1) as f64 * board.square_m / 2.0,
+        0.0,
+    );
+    let reach_down = outline(&board)
+        .iter()
+        .map(|c| (base_from_board * pattern_centre).z - (base_from_board * c).z)
+        .fold(0.0, f64::max);
+    let behind = (0.03 + 0.27 * reach_down).max(0.10);
+    let centre = base_from_board * (pattern_centre + Vector3::new(0.0, 0.0, behind));
     scene.add_box(
         Point3::new(centre.x, centre.y, 0.0),
         Vector3::new(0.04, 0.04, centre.z),
@@ -720,7 +804,7 @@ pub fn simulate_intrinsics_views_with(
             board.inner_cols,
             board.inner_rows,
             s,
-            board.margin_m,
+            board.print_outline(),
             light_material(),
             DARK_ALBEDO,
             DARK_REFLECTIVITY,

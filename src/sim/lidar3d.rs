@@ -4,8 +4,9 @@
 //!
 //! Figures (public datasheets): Avia 240 000 points/s over 70.4 x 77.2 degrees, six lasers,
 //! range precision 2 cm (1 sigma), blind zone 1 m, beam divergence 0.28 x 0.03 degrees;
-//! spinning LiDARs 10 Hz, 0.2 degrees in azimuth, beams spread evenly over -25..+15 degrees,
-//! range precision 1.5 cm. Intensity is a 0-255 reflectivity as Livox reports it (diffuse
+//! spinning LiDARs as [`crate::lidar3d::FiringPattern`] gives them (the VLP-16, VLP-32C and
+//! OS1-64 beam tables and firing times; the generic 32 and 128 beams spread evenly over
+//! -25..+15 degrees at 0.2 degrees), range precision 1.5 cm. Intensity is a 0-255 reflectivity as Livox reports it (diffuse
 //! targets 0-150).
 //!
 //! Not for: 2D LiDARs (see [`crate::sim::lidar`]).
@@ -16,7 +17,7 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 
 use crate::geometry::Pose3;
-use crate::lidar3d::Lidar3dModel;
+use crate::lidar3d::{FiringPattern, Lidar3dModel};
 use crate::pointcloud::PointCloud;
 use crate::sim::Scene;
 
@@ -59,27 +60,37 @@ fn avia_shots(duration_s: f64, rng: &mut impl Rng) -> Vec<Shot> {
     shots
 }
 
-/// A spinning LiDAR: `beams` rings over -25..+15 degrees, 0.2 degrees in azimuth at 10 Hz;
-/// every revolution starts at a random sub-step phase, as real firings drift against the
-/// encoder, so merged revolutions fill in azimuth but never in elevation.
-fn spinning_shots(beams: usize, duration_s: f64, rng: &mut impl Rng) -> Vec<Shot> {
-    const STEPS: usize = 1800;
-    const RATE_HZ: f64 = 10.0;
-    let revolutions = (duration_s * RATE_HZ).round().max(1.0) as usize;
-    let step = std::f64::consts::TAU / STEPS as f64;
-    let mut shots = Vec::with_capacity(revolutions * STEPS * beams);
+/// A spinning LiDAR as it fires ([`FiringPattern`]): each column's lasers at their own times,
+/// so at their own azimuths as the head turns (clockwise seen from above, as Velodyne and
+/// Ouster heads turn); every revolution starts at a random sub-column phase, as real firings
+/// drift against the encoder, so merged revolutions fill in azimuth but never in elevation.
+fn spinning_shots(firing: &FiringPattern, duration_s: f64, rng: &mut impl Rng) -> Vec<Shot> {
+    let columns = firing.columns();
+    let step = firing.azimuth_step();
+    let omega = std::f64::consts::TAU * firing.rate_hz;
+    let rings = firing.rings();
+    let elevations: Vec<f64> = firing
+        .elevations_deg
+        .iter()
+        .map(|e| e.to_radians())
+        .collect();
+    let offsets: Vec<f64> = (0..elevations.len())
+        .map(|l| firing.firing_offset_s(l))
+        .collect();
+    let revolutions = (duration_s * firing.rate_hz).round().max(1.0) as usize;
+    let mut shots = Vec::with_capacity(revolutions * columns * elevations.len());
     for rev in 0..revolutions {
         let phase: f64 = rng.random_range(0.0..step);
-        for s in 0..STEPS {
-            let azimuth = std::f64::consts::PI - phase - s as f64 * step;
-            let time = (rev as f64 + s as f64 / STEPS as f64) / RATE_HZ;
-            for b in 0..beams {
-                let elevation = (-25.0 + 40.0 * b as f64 / (beams - 1) as f64).to_radians();
+        let rev_start = rev as f64 / firing.rate_hz;
+        for c in 0..columns {
+            let column_time = c as f64 * firing.cycle_s;
+            for (laser, (&elevation, &offset)) in elevations.iter().zip(&offsets).enumerate() {
+                let t = column_time + offset;
                 shots.push(Shot {
-                    azimuth,
+                    azimuth: std::f64::consts::PI - phase - omega * t,
                     elevation,
-                    time,
-                    ring: b as u16,
+                    time: rev_start + t,
+                    ring: rings[laser],
                 });
             }
         }
@@ -108,14 +119,19 @@ pub fn simulate_cloud(
     duration_s: f64,
     rng: &mut impl Rng,
 ) -> PointCloud {
-    let shots = match model {
-        Lidar3dModel::Avia => avia_shots(duration_s, rng),
-        Lidar3dModel::Spinning32 => spinning_shots(32, duration_s, rng),
-        Lidar3dModel::Spinning128 => spinning_shots(128, duration_s, rng),
-    };
-    let (range_sigma, min_range, footprint) = match model {
-        Lidar3dModel::Avia => (0.02, 1.0, [0.14f64.to_radians(), 0.015f64.to_radians()]),
-        _ => (0.015, 0.5, [0.09f64.to_radians(), 0.09f64.to_radians()]),
+    let (shots, range_sigma, min_range, footprint) = match model.firing() {
+        None => (
+            avia_shots(duration_s, rng),
+            0.02,
+            1.0,
+            [0.14f64.to_radians(), 0.015f64.to_radians()],
+        ),
+        Some(firing) => (
+            spinning_shots(&firing, duration_s, rng),
+            firing.range_sigma_m,
+            firing.min_range_m,
+            [0.09f64.to_radians(), 0.09f64.to_radians()],
+        ),
     };
     let angle_sigma = 0.01f64.to_radians();
     let origin: Point3<f64> = world_from_lidar.translation.vector.into();
@@ -262,6 +278,34 @@ mod tests {
         );
         let times = cloud.time.as_ref().unwrap();
         assert!(times.iter().all(|t| (0.0..0.1).contains(t)));
+    }
+
+    #[test]
+    fn a_vlp16_fires_its_table_at_its_times() {
+        let scene = Scene::bare_room(-5.0, 5.0, -5.0, 5.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let pose = Pose3::translation(0.0, 0.0, 1.2);
+        let cloud = simulate_cloud(&scene, &pose, Lidar3dModel::Vlp16, 0.1, &mut rng);
+        let (rings, times) = (cloud.ring.as_ref().unwrap(), cloud.time.as_ref().unwrap());
+        // Ring r (velodyne numbering, from the bottom) is at -15 + 2 r degrees.
+        for (p, &r) in cloud.points.iter().zip(rings).take(5000) {
+            let el = p.z.atan2(p.x.hypot(p.y)).to_degrees();
+            assert!(
+                (el - (-15.0 + 2.0 * r as f64)).abs() < 0.1,
+                "ring {r}: {el}"
+            );
+        }
+        // Firing times: laser id l fires l x 2.304 us into its 55.296 us cycle; laser 0 is
+        // ring 0 (-15 degrees), laser 1 ring 8 (+1), laser 2 ring 1 (-13), ...
+        for (&r, &t) in rings.iter().zip(times).take(2000) {
+            let in_cycle = t.rem_euclid(55.296e-6);
+            let expected_laser = (in_cycle / 2.304e-6).round() as usize;
+            let ring_of = [0u16, 8, 1, 9, 2, 10, 3, 11, 4, 12, 5, 13, 6, 14, 7, 15];
+            assert_eq!(ring_of[expected_laser], r, "time {t}");
+        }
+        // 1808 columns per revolution at 600 rpm: 0.2 degrees apart.
+        let firing = Lidar3dModel::Vlp16.firing().unwrap();
+        assert_eq!(firing.columns(), 1808);
     }
 
     #[test]

@@ -261,8 +261,9 @@ impl Scene {
         }
     }
 
-    /// Adds a checkerboard panel (squares plus `margin_m` of light border) at
-    /// `world_from_board`; returns its material index.
+    /// Adds a checkerboard panel at `world_from_board`: the squares on a light panel whose
+    /// extent `outline` (x0, y0, x1, y1, board coordinates: corner (i, j) at (i s, j s)) is
+    /// the print's margin or the larger board it is mounted on; returns its material index.
     #[allow(clippy::too_many_arguments)]
     pub fn add_checkerboard(
         &mut self,
@@ -270,7 +271,7 @@ impl Scene {
         inner_cols: usize,
         inner_rows: usize,
         square_m: f64,
-        margin_m: f64,
+        outline: [f64; 4],
         light: Material,
         dark_albedo: [f64; 3],
         dark_reflectivity: f64,
@@ -285,9 +286,7 @@ impl Scene {
             dark_reflectivity,
         });
         let id = self.add_material(m);
-        let (x0, y0) = (-square_m - margin_m, -square_m - margin_m);
-        let x1 = inner_cols as f64 * square_m + margin_m;
-        let y1 = inner_rows as f64 * square_m + margin_m;
+        let [x0, y0, x1, y1] = outline;
         // Counter-clockwise seen from the front (board -z), so the normal faces the viewer.
         let corners = [(x0, y0), (x0, y1), (x1, y1), (x1, y0)]
             .iter()
