@@ -5,6 +5,7 @@
 mod bad_input;
 mod bags;
 mod checkerboard;
+mod clouds;
 mod common;
 mod contours;
 mod detection;

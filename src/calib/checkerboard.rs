@@ -1074,6 +1074,89 @@ fn solve_joint(
     Ok(solve_pnp(cam, &object, &pixels)?.camera_from_object)
 }
 
+/// Chooses, for every shot, which of its placements (its correspondences, then its
+/// alternatives) to use: the labelling under which all shots agree on one extrinsic.
+///
+/// A single shot cannot tell its placements apart (each is one rigid board, and a pose
+/// absorbs the shift between them), but two shots of different orientations can: only the
+/// right placements put the same corners at the same place. So the shots are added one at a
+/// time, each with the placement that keeps the joint fit best, once from each placement of
+/// the first shot; the labelling with the lower final RMS is then improved by single changes
+/// while any lowers the joint RMS.
+fn choose_placements(
+    cam: &PinholeCamera,
+    shots: &[ShotAnalysis],
+) -> Result<(Vec<usize>, Pose3), CheckerboardError> {
+    let options = |k: usize| -> Vec<&[Correspondence]> {
+        std::iter::once(shots[k].correspondences.as_slice())
+            .chain(shots[k].alternatives.iter().map(Vec::as_slice))
+            .collect()
+    };
+    let joint_rms = |sets: &[&[Correspondence]], pose: &Pose3| -> f64 {
+        let all: Vec<Correspondence> = sets.iter().flat_map(|s| s.to_vec()).collect();
+        shot_errors(cam, pose, &all).1
+    };
+    // Most corners first: the best-constrained shots set the labelling.
+    let mut order: Vec<usize> = (0..shots.len()).collect();
+    order.sort_by_key(|&k| std::cmp::Reverse(shots[k].correspondences.len()));
+    let mut best: Option<(f64, Vec<usize>, Pose3)> = None;
+    for first in 0..options(order[0]).len() {
+        let mut choice = vec![0usize; shots.len()];
+        choice[order[0]] = first;
+        let mut sets: Vec<&[Correspondence]> = vec![options(order[0])[first]];
+        let mut pose = solve_joint(cam, &sets, None)?;
+        for &k in &order[1..] {
+            let mut pick: Option<(f64, usize, Pose3)> = None;
+            for (c, set) in options(k).into_iter().enumerate() {
+                let mut trial = sets.clone();
+                trial.push(set);
+                let p = solve_joint(cam, &trial, Some(&pose))?;
+                let e = joint_rms(&trial, &p);
+                if pick.as_ref().is_none_or(|b| e < b.0) {
+                    pick = Some((e, c, p));
+                }
+            }
+            let (_, c, p) = pick.expect("every shot has a placement");
+            choice[k] = c;
+            sets.push(options(k)[c]);
+            pose = p;
+        }
+        let e = joint_rms(&sets, &pose);
+        if best.as_ref().is_none_or(|b| e < b.0) {
+            best = Some((e, choice, pose));
+        }
+    }
+    // Then single changes while any lowers the joint RMS (the greedy order can lock in an
+    // early mistake).
+    let (mut e, mut choice, mut pose) = best.expect("the first shot has a placement");
+    let solve_with = |choice: &[usize], start: &Pose3| -> Result<(f64, Pose3), CheckerboardError> {
+        let sets: Vec<&[Correspondence]> = (0..shots.len()).map(|k| options(k)[choice[k]]).collect();
+        let p = solve_joint(cam, &sets, Some(start))?;
+        Ok((joint_rms(&sets, &p), p))
+    };
+    for _ in 0..shots.len() {
+        let mut improved = false;
+        for k in 0..shots.len() {
+            for c in 0..options(k).len() {
+                if c == choice[k] {
+                    continue;
+                }
+                let mut trial = choice.clone();
+                trial[k] = c;
+                let (te, tp) = solve_with(&trial, &pose)?;
+                if te < e - 1e-9 {
+                    (e, choice, pose) = (te, trial, tp);
+                    improved = true;
+                }
+            }
+        }
+        if !improved {
+            break;
+        }
+    }
+    Ok((choice, pose))
+}
+
 fn shot_errors(cam: &PinholeCamera, pose: &Pose3, set: &[Correspondence]) -> (f64, f64) {
     let object: Vec<_> = set.iter().map(|c| c.lidar_xyz).collect();
     let pixels: Vec<_> = set.iter().map(|c| c.pixel).collect();
@@ -1084,8 +1167,8 @@ fn shot_errors(cam: &PinholeCamera, pose: &Pose3, set: &[Correspondence]) -> (f6
 
 /// Solves the extrinsic from the shots' correspondences jointly (EPnP, then LM): every shot
 /// constrains the same rigid mounting. With several shots it then
-/// - picks, for a shot whose camera grid has several placements the image cannot tell apart,
-///   the one the joint solution agrees with best;
+/// - picks, for shots whose camera grid has several placements the image cannot tell apart,
+///   the labelling under which all shots agree ([`choose_placements`]);
 /// - drops a shot whose RMS is more than 3 times the median shot's (and above 2 px), worst
 ///   first, re-solving each time, and says which and why;
 /// - gives each axis's one-sigma uncertainty by a jackknife over the shots, which counts the
@@ -1099,22 +1182,16 @@ pub fn solve(
     let mut used: Vec<usize> = (0..shots.len()).collect();
     let mut dropped = Vec::new();
     let mut pose = solve_joint(cam, &sets(&chosen, &used), None)?;
-    if shots.len() > 1 {
-        for _ in 0..2 {
-            let mut changed = false;
-            for (k, s) in shots.iter().enumerate() {
-                for alt in &s.alternatives {
-                    if shot_errors(cam, &pose, alt).1 < shot_errors(cam, &pose, chosen[k]).1 {
-                        chosen[k] = alt.as_slice();
-                        changed = true;
-                    }
-                }
-            }
-            if !changed {
-                break;
-            }
-            pose = solve_joint(cam, &sets(&chosen, &used), Some(&pose))?;
+    if shots.len() > 1 && shots.iter().any(|s| !s.alternatives.is_empty()) {
+        let (choice, p) = choose_placements(cam, shots)?;
+        for (k, &c) in choice.iter().enumerate() {
+            chosen[k] = if c == 0 {
+                &shots[k].correspondences
+            } else {
+                &shots[k].alternatives[c - 1]
+            };
         }
+        pose = p;
     }
     while used.len() >= 3 {
         let rms_of: Vec<(usize, f64)> = used

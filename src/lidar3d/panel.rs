@@ -141,15 +141,24 @@ impl Rectangle {
             params = lm::minimize(&residuals, params.clone()).params;
             let r = residuals(&params);
             rms = (r.norm_squared() / r.len() as f64).sqrt();
-            if round >= 3 {
-                // A robust band (the median absolute residual, as a sigma): a ring cut short
-                // by something in front of the panel ends far inside it and must not pull the
-                // outline.
-                let mut abs: Vec<f64> = r.iter().map(|v| v.abs()).collect();
+            if round >= 1 {
+                // A band that narrows to a robust one (the median absolute residual, as a
+                // sigma): a ring cut short by something in front of the panel, or running on
+                // onto the stand behind its edge, must not pull the outline.
+                let all: Vec<f64> = ends
+                    .iter()
+                    .map(|q| Self::nearest_side(&params, q, hw, hh).1.abs())
+                    .collect();
+                let mut abs: Vec<f64> = all.clone();
                 abs.sort_by(f64::total_cmp);
-                let limit = (3.0 * 1.4826 * abs[abs.len() / 2]).max(0.03);
-                for (q, u) in ends.iter().zip(used.iter_mut()) {
-                    *u = Self::nearest_side(&params, q, hw, hh).1.abs() < limit;
+                let robust = (3.0 * 1.4826 * abs[abs.len() / 2]).max(0.03);
+                let limit = match round {
+                    1 => robust.max(0.12),
+                    2 => robust.max(0.06),
+                    _ => robust,
+                };
+                for (a, u) in all.iter().zip(used.iter_mut()) {
+                    *u = *a < limit;
                 }
             }
         }
@@ -163,6 +172,17 @@ impl Rectangle {
             rms,
             ends_per_side,
         }
+    }
+
+    /// How well the fit explains its ends: the RMS of those kept, with every dropped end
+    /// counted as a 3 cm miss (so dropping half the ends is no way to a small RMS).
+    fn score(&self) -> f64 {
+        let kept = self.used.iter().filter(|&&u| u).count() as f64;
+        let dropped = self.used.len() as f64 - kept;
+        if !self.rms.is_finite() || kept == 0.0 {
+            return f64::INFINITY;
+        }
+        ((self.rms.powi(2) * kept + 0.03f64.powi(2) * dropped) / (kept + dropped)).sqrt()
     }
 
     /// Whether a plane-frame point lies inside, grown by `pad`.
@@ -324,7 +344,9 @@ pub fn fit_panel(
         .collect();
     let mut on_plane: Vec<usize> = inliers.iter().map(|&i| near[i]).collect();
     let az_ref = centre_guess.y.atan2(centre_guess.x);
-    let keep = |q: &Point3<f64>| in_box(&(to_board * q), grow - 0.03);
+    // Ring ends count only near where the panel is predicted: a run on the stand's foot or
+    // another surface within the plane's band elsewhere in the box is not the panel's.
+    let keep = |q: &Point3<f64>| in_box(&(to_board * q), core_grow);
     let mut rectangle: Option<Rectangle> = None;
     let mut frame = PlaneFrame::new(&plane, &centre_guess, &(predicted.rotation * Vector3::x()))
         .ok_or(PanelError::NoPlane { points: pts.len() })?;
@@ -374,25 +396,44 @@ pub fn fit_panel(
         if rings < 3 {
             return Err(PanelError::TooFewRings { rings });
         }
-        let start = match round {
+        rectangle = Some(match round {
+            // Several starts (the ends' centroid and the predicted centre, the predicted angle
+            // and up to 17 degrees either way): a wrong assignment of ends to sides near a
+            // corner is a local minimum; the fit whose ends lie closest wins.
             0 => {
                 let centroid = ends
                     .iter()
                     .fold(Vector3::zeros(), |a, e| a + e.coords.push(0.0))
                     / ends.len().max(1) as f64;
-                DVector::from_column_slice(&[centroid.x, centroid.y, 0.0])
+                let mut best: Option<Rectangle> = None;
+                for (cx, cy) in [(centroid.x, centroid.y), (0.0, 0.0)] {
+                    for angle in [0.0, -0.15, 0.15, -0.3, 0.3] {
+                        let r = Rectangle::fit(
+                            &ends,
+                            hw,
+                            hh,
+                            DVector::from_column_slice(&[cx, cy, angle]),
+                        );
+                        if best.as_ref().is_none_or(|b| r.score() < b.score()) {
+                            best = Some(r);
+                        }
+                    }
+                }
+                best.expect("starts tried")
             }
             // The frame was built on the previous rectangle's centre and axis.
-            _ => DVector::from_column_slice(&[0.0, 0.0, 0.0]),
-        };
-        rectangle = Some(Rectangle::fit(&ends, hw, hh, start));
+            _ => Rectangle::fit(&ends, hw, hh, DVector::from_column_slice(&[0.0, 0.0, 0.0])),
+        });
     }
     let rect = rectangle.expect("two rounds ran");
-    let cut = rect.ends_per_side.iter().filter(|&&n| n >= 2).count();
+    // Every edge must be cut by a ring (one end fixes an edge's line, given the others).
+    let cut = rect.ends_per_side.iter().filter(|&&n| n >= 1).count();
     if cut < 4 {
         return Err(PanelError::EdgesNotCut { sides: cut });
     }
-    let limit = 0.04;
+    // Ring ends fit a right panel to a few millimetres (the range noise is lifted out, the
+    // azimuth step corrected); 15 mm is a misread edge or a wrong size.
+    let limit = 0.015;
     if !(rect.rms <= limit) {
         return Err(PanelError::OutlineMisfit {
             rms_mm: rect.rms * 1e3,

@@ -730,6 +730,19 @@ impl Value {
         s as f64 + rem as f64 / 1e9
     }
 
+    /// Nanoseconds, whatever the type (a float too), as seconds.
+    #[inline]
+    fn nanos_as_seconds(self) -> f64 {
+        match self {
+            Value::F(v) => {
+                // Whole seconds first, so an absolute stamp keeps its sub-second part.
+                let s = (v / 1e9).floor();
+                s + (v - s * 1e9) / 1e9
+            }
+            other => other.as_seconds(),
+        }
+    }
+
     /// Saturating conversion (out-of-range values clamp, NaN gives 0): a ring or label that
     /// does not fit is a file problem the caller can see as 0 or the maximum, not a panic.
     #[inline]
@@ -789,6 +802,8 @@ enum Target {
     Z,
     Intensity,
     Time,
+    /// A float time in nanoseconds (livox_ros_driver2's f64 `timestamp`).
+    TimeNanos,
     Ring,
     /// Packed 0x00RRGGBB (`rgb` float bits or `rgba` u32).
     Rgb,
@@ -843,6 +858,22 @@ fn map_fields<'a>(
             });
         }
     }
+    // livox_ros_driver2 (fields `tag` and `line` beside it) writes its f64 `timestamp` in
+    // nanoseconds, against the float-is-seconds rule.
+    let livox = ["tag", "line"]
+        .iter()
+        .all(|want| names.clone().any(|(name, _)| name.eq_ignore_ascii_case(want)));
+    for (target, i) in out.iter_mut() {
+        if *target == Target::Time
+            && livox
+                && names
+                    .clone()
+                    .nth(*i)
+                    .is_some_and(|(name, _)| name.eq_ignore_ascii_case("timestamp"))
+        {
+            *target = Target::TimeNanos;
+        }
+    }
     let has = |t: Target| out.iter().any(|&(o, _)| o == t);
     if has(Target::Rgb) || !(has(Target::Red) && has(Target::Green) && has(Target::Blue)) {
         out.retain(|&(t, _)| !matches!(t, Target::Red | Target::Green | Target::Blue));
@@ -856,7 +887,7 @@ fn cloud_for(targets: impl Iterator<Item = Target>, n: usize) -> PointCloud {
     for t in targets {
         match t {
             Target::Intensity => c.intensity = Some(Vec::with_capacity(n)),
-            Target::Time => c.time = Some(Vec::with_capacity(n)),
+            Target::Time | Target::TimeNanos => c.time = Some(Vec::with_capacity(n)),
             Target::Ring => c.ring = Some(Vec::with_capacity(n)),
             Target::Rgb | Target::Red => c.rgb = Some(Vec::with_capacity(n)),
             Target::Label => c.label = Some(Vec::with_capacity(n)),
@@ -918,6 +949,11 @@ fn decode_columns(data: &[u8], n: usize, cols: &[Column], big_endian: bool) -> O
             Target::Time => {
                 if let Some(v) = &mut cloud.time {
                     v.extend(values(*c).map(Value::as_seconds));
+                }
+            }
+            Target::TimeNanos => {
+                if let Some(v) = &mut cloud.time {
+                    v.extend(values(*c).map(Value::nanos_as_seconds));
                 }
             }
             Target::Ring => {
@@ -1133,6 +1169,9 @@ fn decode_ascii(
                             push_opt(&mut cloud.intensity, Some(v.as_f64() as f32))
                         }
                         Target::Time => push_opt(&mut cloud.time, Some(v.as_seconds())),
+                        Target::TimeNanos => {
+                            push_opt(&mut cloud.time, Some(v.nanos_as_seconds()))
+                        }
                         Target::Ring => push_opt(&mut cloud.ring, Some(v.as_u16_sat())),
                         Target::Label => push_opt(&mut cloud.label, Some(v.as_u8_sat())),
                         Target::Red => colour[0] = v.as_colour(),

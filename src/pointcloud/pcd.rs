@@ -25,8 +25,8 @@
 //! - time: `time` (Velodyne, f32 seconds since the frame start), `t` (Ouster, u32 ns since
 //!   the frame start), `offset_time` (Livox, u32 ns), `timestamp` (f64 seconds, or u64 ns when
 //!   integer; usually absolute). The rule for all of them: **float types are seconds, integer
-//!   types are nanoseconds**, converted to seconds. Note that livox_ros_driver2 writes
-//!   nanoseconds in an f64 `timestamp`; such values come out 1e9 too large.
+//!   types are nanoseconds**, converted to seconds; except livox_ros_driver2's layout
+//!   (fields `tag` and `line` present), whose f64 `timestamp` is nanoseconds and read as such.
 //! - ring: `ring` (u8/u16), `line` (Livox u8);
 //! - colour: `rgb` (F 4, PCL's packed float: its bits as u32 are 0x00RRGGBB) or `rgba` (U 4,
 //!   0xAARRGGBB; alpha dropped);

@@ -250,9 +250,10 @@ fn perturbed(nominal: &Pose3, rng: &mut impl Rng) -> Pose3 {
     )
 }
 
-/// The room with some furniture around the board's area.
-fn room(rng: &mut impl Rng) -> Scene {
-    let mut s = Scene::bare_room(-2.5, 5.5, -3.5, 3.5);
+/// The room with some furniture around the board's area; its far wall at `far_wall_x`
+/// (5.5 m, or beyond the farthest board).
+fn room(far_wall_x: f64, rng: &mut impl Rng) -> Scene {
+    let mut s = Scene::bare_room(-2.5, far_wall_x, -3.5, 3.5);
     let cabinet = s.add_material(Material::plain([0.35, 0.25, 0.18], 0.35));
     let carton = s.add_material(Material::plain([0.6, 0.5, 0.35], 0.55));
     let grey = s.add_material(Material::plain([0.3, 0.32, 0.35], 0.25));
@@ -464,7 +465,9 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             }
         };
 
-        let mut scene = room(&mut rng);
+        // The far wall 1.5 m behind the farthest board (a board never stands in it).
+        let far_wall = (config.distance_m.1 + 1.5).max(5.5);
+        let mut scene = room(far_wall, &mut rng);
         let board_material = scene.add_checkerboard(
             &base_from_board,
             board.inner_cols,
@@ -514,7 +517,12 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
         .iter()
         .map(|c| (base_from_board * pattern_centre).z - (base_from_board * c).z)
         .fold(0.0, f64::max);
-    let behind = (0.03 + 0.27 * reach_down).max(0.10);
+    // A panel's stand clamps to its back further behind (a print's pole stays at 10 cm).
+    let behind = if board.has_panel() {
+        0.12 + 0.27 * reach_down
+    } else {
+        (0.03 + 0.27 * reach_down).max(0.10)
+    };
     let centre = base_from_board * (pattern_centre + Vector3::new(0.0, 0.0, behind));
     scene.add_box(
         Point3::new(centre.x, centre.y, 0.0),
