@@ -120,6 +120,7 @@ fn main() {
             match method {
                 LidarCorners::Fitted => "fitted",
                 LidarCorners::Lifted => "lifted",
+                LidarCorners::Panel => "panel",
             }
         );
     }
@@ -155,6 +156,123 @@ fn main() {
     println!(
         "camera images and truth CSVs for tools/opencv_chessboard.py: {}",
         out_dir.display()
+    );
+    vlp16_sessions(quick);
+}
+
+/// Issue 15's many-shot session: a VLP-16 and a 1920x1200 equidistant camera, 20 shots of a
+/// 6 x 8 inner-corner, 100 mm board on a 1000 x 800 mm panel 2.5-6 m away (5 seeds; the
+/// smoke run 1 seed of 5 shots). Timed on one core: every shot's detection and panel fit,
+/// then the joint solve with its placement labelling, drops and jackknife. Also each shot
+/// alone, calibrated by itself.
+fn vlp16_sessions(quick: bool) {
+    let (seeds, shots): (Vec<u64>, u64) = if quick {
+        (vec![1], 5)
+    } else {
+        ((1..=5).collect(), 20)
+    };
+    let (mut joint_rot, mut joint_trans, mut joint_s) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut one_rot, mut one_trans) = (Vec::new(), Vec::new());
+    for &seed in &seeds {
+        let mut sims = Vec::new();
+        for k in 0..shots {
+            let mut config = CheckerboardSimConfig::panel_session(Lidar3dModel::Vlp16, seed);
+            config.lens = lidarcam::camera::LensModel::Equidistant;
+            config.shot = k;
+            if quick {
+                config.samples_per_side = 2;
+            }
+            sims.push(simulate_checkerboard(&config));
+        }
+        let rig = &sims[0].rig;
+        let cam = rig.cameras[0].model().expect("intrinsics");
+        let nominal = rig.cameras[0]
+            .base_from_camera
+            .to_pose()
+            .expect("pose")
+            .inverse()
+            * rig
+                .lidar3d
+                .as_ref()
+                .and_then(|l| l.base_from_lidar.as_ref())
+                .expect("nominal")
+                .to_pose()
+                .expect("pose");
+        let truth = sims[0].truth.camera_from_lidar();
+        let options = CheckerboardOptions::for_model(Lidar3dModel::Vlp16);
+        let start = Instant::now();
+        let analyses: Vec<_> = sims
+            .iter()
+            .enumerate()
+            .filter_map(|(k, s)| {
+                let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
+                analyse_shot(
+                    k,
+                    &cam,
+                    &s.truth.board,
+                    &gray,
+                    &s.cloud,
+                    Some(&nominal),
+                    &options,
+                )
+                .ok()
+            })
+            .collect();
+        let calib = solve(&cam, &analyses);
+        let seconds = start.elapsed().as_secs_f64();
+        let Ok(calib) = calib else {
+            println!(
+                "vlp-16 seed {seed}: no calibration ({} shots read)",
+                analyses.len()
+            );
+            continue;
+        };
+        let err = |p: &lidarcam::geometry::Pose3| {
+            (
+                rotation_error_deg(&p.rotation, &truth.rotation),
+                (p.translation.vector - truth.translation.vector).norm() * 100.0,
+            )
+        };
+        let (rot, trans) = err(&calib.camera_from_lidar);
+        println!(
+            "vlp-16 seed {seed}: {} of {shots} shots read, {} used; rotation {rot:.4} deg, translation {trans:.3} cm; one sigma {:?} deg, {:?} m; {seconds:.2} s on one core",
+            analyses.len(),
+            calib.shots_used.len(),
+            calib
+                .sigma_rotation_deg
+                .map(|s| s.map(|v| (v * 1e4).round() / 1e4)),
+            calib
+                .sigma_translation_m
+                .map(|s| s.map(|v| (v * 1e5).round() / 1e5)),
+        );
+        joint_rot.push(rot);
+        joint_trans.push(trans);
+        joint_s.push(seconds);
+        for a in &analyses {
+            if let Ok(c) = solve(&cam, std::slice::from_ref(a)) {
+                let (r, t) = err(&c.camera_from_lidar);
+                one_rot.push(r);
+                one_trans.push(t);
+            }
+        }
+    }
+    if joint_rot.is_empty() {
+        return;
+    }
+    println!(
+        "vlp-16, {shots} panel shots: median over {} seeds rotation {:.4} deg, translation {:.3} cm, {:.2} s on one core",
+        joint_rot.len(),
+        median(&mut joint_rot),
+        median(&mut joint_trans),
+        median(&mut joint_s)
+    );
+    let n = one_rot.len();
+    println!(
+        "vlp-16, one panel shot alone: median over {n} shots rotation {:.3} deg, translation {:.2} cm (90th percentile {:.3} deg, {:.2} cm)",
+        median(&mut one_rot),
+        median(&mut one_trans),
+        one_rot[(n * 9 / 10).min(n - 1)],
+        one_trans[(n * 9 / 10).min(n - 1)]
     );
 }
 

@@ -703,3 +703,180 @@ fn intrinsics_from_photo_like_views_with_glare_jpeg_and_hands() {
     assert_eq!(v["distortion_error"].as_array().unwrap().len(), 5);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Issue 15's target on the simulator: a VLP-16 and a 1920x1200 equidistant camera, 20
+/// shots of a 6 x 8 inner-corner, 100 mm board on a 1000 x 800 mm panel 2.5-6 m away; the
+/// median over seeds within 0.3 degrees and 2 cm of the truth. The stated one-sigma per axis
+/// is checked against the truth too: no seed's error is more than 4 times it. (Three seeds
+/// here, rendered at 2x2 samples a pixel for time; the README's five come from
+/// `lidarcam compare --lidar3d vlp-16`.)
+#[test]
+fn vlp16_sessions_of_twenty_panel_shots_meet_the_targets() {
+    use lidarcam::calib::checkerboard::{CheckerboardOptions, analyse_shot, solve};
+    let _exclusive = crate::common::cpu_exclusive();
+    let (mut rotations, mut translations) = (Vec::new(), Vec::new());
+    for seed in 1..=3u64 {
+        let mut analyses = Vec::new();
+        let mut cam = None;
+        let mut truth = None;
+        for k in 0..20 {
+            let mut config = CheckerboardSimConfig::panel_session(Lidar3dModel::Vlp16, seed);
+            config.lens = lidarcam::camera::LensModel::Equidistant;
+            config.samples_per_side = 2;
+            config.shot = k;
+            let s = simulate_checkerboard(&config);
+            let c = s.rig.cameras[0].model().unwrap();
+            let nominal = s.rig.cameras[0]
+                .base_from_camera
+                .to_pose()
+                .unwrap()
+                .inverse()
+                * s.rig
+                    .lidar3d
+                    .as_ref()
+                    .unwrap()
+                    .base_from_lidar
+                    .as_ref()
+                    .unwrap()
+                    .to_pose()
+                    .unwrap();
+            let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
+            let options = CheckerboardOptions::for_model(Lidar3dModel::Vlp16);
+            let board = s.rig.checkerboard.unwrap();
+            if let Ok(a) = analyse_shot(
+                k as usize,
+                &c,
+                &board,
+                &gray,
+                &s.cloud,
+                Some(&nominal),
+                &options,
+            ) {
+                // Every corner the camera found gets its LiDAR position from the panel.
+                assert!(
+                    a.panel.is_some() && a.correspondences.len() == a.camera_corners,
+                    "shot {k}"
+                );
+                analyses.push(a);
+            }
+            cam = Some(c);
+            truth = Some(s.truth.camera_from_lidar());
+        }
+        assert!(
+            analyses.len() >= 15,
+            "seed {seed}: {} of 20 shots read",
+            analyses.len()
+        );
+        let (cam, truth) = (cam.unwrap(), truth.unwrap());
+        let calib = solve(&cam, &analyses).unwrap();
+        let p = calib.camera_from_lidar;
+        let rot = lidarcam::geometry::rotation_error_deg(&p.rotation, &truth.rotation);
+        let trans = (p.translation.vector - truth.translation.vector).norm() * 100.0;
+        let sr = calib.sigma_rotation_deg.unwrap();
+        let st = calib.sigma_translation_m.unwrap();
+        let sigma_rot = (sr[0] * sr[0] + sr[1] * sr[1] + sr[2] * sr[2]).sqrt();
+        let sigma_trans = (st[0] * st[0] + st[1] * st[1] + st[2] * st[2]).sqrt() * 100.0;
+        eprintln!(
+            "seed {seed}: {rot:.3} deg, {trans:.2} cm; sigma {sigma_rot:.3} deg, {sigma_trans:.2} cm; {} shots used, {} dropped",
+            calib.shots_used.len(),
+            calib.dropped.len()
+        );
+        assert!(
+            rot <= 4.0 * sigma_rot && trans <= 4.0 * sigma_trans,
+            "seed {seed}: the error ({rot:.3} deg, {trans:.2} cm) is beyond 4 sigma ({sigma_rot:.3} deg, {sigma_trans:.2} cm)"
+        );
+        rotations.push(rot);
+        translations.push(trans);
+    }
+    rotations.sort_by(f64::total_cmp);
+    translations.sort_by(f64::total_cmp);
+    assert!(
+        rotations[1] <= 0.3 && translations[1] <= 2.0,
+        "median {:.3} deg, {:.2} cm",
+        rotations[1],
+        translations[1]
+    );
+}
+
+/// The command's view of a many-shot session: each shot's panel fit and residuals, a shot
+/// that cannot be read left out with its reason (which shot, which file), the one-sigma per
+/// axis.
+#[test]
+fn calibrate_checkerboard_reports_shots_one_by_one_and_leaves_out_a_bad_one() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let mut dirs = Vec::new();
+    for k in 0..5 {
+        let mut config = CheckerboardSimConfig::panel_session(Lidar3dModel::Vlp16, 8);
+        config.samples_per_side = 2;
+        config.shot = k;
+        dirs.push(shot_dir(
+            &format!("vlp16-{k}"),
+            &simulate_checkerboard(&config),
+        ));
+    }
+    // Shot 2's image shows no board.
+    let blank = dirs[2].join("blank.png");
+    image::RgbImage::from_pixel(1920, 1200, image::Rgb([120, 120, 120]))
+        .save(&blank)
+        .unwrap();
+    let clouds: Vec<String> = dirs
+        .iter()
+        .map(|d| d.join("cloud.pcd").display().to_string())
+        .collect();
+    let mut images: Vec<String> = dirs
+        .iter()
+        .map(|d| d.join("image.png").display().to_string())
+        .collect();
+    images[2] = blank.display().to_string();
+    let rig = dirs[0].join("rig.toml").display().to_string();
+    let mut args = vec![
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig.as_str(),
+        "--json",
+        "--cloud",
+    ];
+    args.extend(clouds.iter().map(String::as_str));
+    args.push("--image");
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["shots_used"], serde_json::json!([0, 1, 3, 4]), "{v}");
+    let dropped = v["dropped"].as_array().unwrap();
+    assert_eq!(dropped.len(), 1, "{v}");
+    assert_eq!(dropped[0]["shot"], 2);
+    let reason = dropped[0]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("shot 2")
+            && reason.contains("camera image")
+            && reason.contains("blank.png"),
+        "{reason}"
+    );
+    for s in v["shots"].as_array().unwrap() {
+        assert_eq!(s["lidar_corner_method"], "panel", "{s}");
+        assert!(s["panel"]["edge_rms_mm"].as_f64().unwrap() < 15.0, "{s}");
+        assert_eq!(s["corners_used"], 48);
+        assert!(s["reprojection_rms_px"].as_f64().unwrap() < 1.0, "{s}");
+    }
+    for key in ["sigma_rotation_deg", "sigma_translation_m"] {
+        let sigma = v[key].as_array().unwrap();
+        assert_eq!(sigma.len(), 3);
+        assert!(sigma.iter().all(|x| x.as_f64().unwrap() > 0.0), "{v}");
+    }
+    assert!(v["rotation_error_deg"].as_f64().unwrap() < 0.3, "{v}");
+    assert!(v["translation_error_cm"].as_f64().unwrap() < 2.0, "{v}");
+    // One bad shot alone is an error, not a calibration.
+    let (ok, _, err) = lidarcam(&[
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig.as_str(),
+        "--cloud",
+        clouds[2].as_str(),
+        "--image",
+        images[2].as_str(),
+    ]);
+    assert!(!ok && err.contains("camera image"), "{err}");
+}

@@ -20,7 +20,10 @@ fn check_points(cloud: &lidarcam::pointcloud::PointCloud, name: &str) {
         let kf = k as f64;
         let want = [1.0 + 0.01 * kf, -0.5 + 0.02 * kf, 0.1 - 0.005 * kf];
         for (got, want) in [p.x, p.y, p.z].iter().zip(want) {
-            assert!((got - want).abs() < 1e-6, "{name} point {k}: {got} vs {want}");
+            assert!(
+                (got - want).abs() < 1e-6,
+                "{name} point {k}: {got} vs {want}"
+            );
         }
         assert_eq!(intensity[k], 10.0 + k as f32, "{name} point {k}");
         assert_eq!(ring[k] as usize, k % 16, "{name} point {k}");
@@ -48,7 +51,10 @@ fn each_drivers_pcd_layout_reads_with_its_time_in_seconds() {
     check_points(&l, "livox");
     for (k, t) in l.time.as_ref().unwrap().iter().enumerate() {
         let want = (1.7e18 + k as f64 * 1e4) / 1e9;
-        assert!((t - want).abs() < 1e-6, "livox timestamp {k}: {t} vs {want}");
+        assert!(
+            (t - want).abs() < 1e-6,
+            "livox timestamp {k}: {t} vs {want}"
+        );
     }
     // Consecutive Livox stamps are 10 us apart (to the f64's 256 ns at 1.7e18 ns).
     let lt = l.time.as_ref().unwrap();

@@ -793,7 +793,9 @@ fn panel_shot(
         });
     }
     let s = board.square_m;
-    let mut tried: Vec<(f64, (f64, f64), Vec<Correspondence>, PanelFit)> = Vec::new();
+    // (distance from nominal in tolerances, (degrees, metres) from it, correspondences, fit)
+    type Tried = (f64, (f64, f64), Vec<Correspondence>, PanelFit);
+    let mut tried: Vec<Tried> = Vec::new();
     let mut last_error = None;
     for placement in &places {
         let placed: Vec<((i32, i32), Point2<f64>)> = cam_det
@@ -1130,7 +1132,8 @@ fn choose_placements(
     // early mistake).
     let (mut e, mut choice, mut pose) = best.expect("the first shot has a placement");
     let solve_with = |choice: &[usize], start: &Pose3| -> Result<(f64, Pose3), CheckerboardError> {
-        let sets: Vec<&[Correspondence]> = (0..shots.len()).map(|k| options(k)[choice[k]]).collect();
+        let sets: Vec<&[Correspondence]> =
+            (0..shots.len()).map(|k| options(k)[choice[k]]).collect();
         let p = solve_joint(cam, &sets, Some(start))?;
         Ok((joint_rms(&sets, &p), p))
     };

@@ -434,7 +434,7 @@ pub fn fit_panel(
     // Ring ends fit a right panel to a few millimetres (the range noise is lifted out, the
     // azimuth step corrected); 15 mm is a misread edge or a wrong size.
     let limit = 0.015;
-    if !(rect.rms <= limit) {
+    if rect.rms.is_nan() || rect.rms > limit {
         return Err(PanelError::OutlineMisfit {
             rms_mm: rect.rms * 1e3,
             limit_mm: limit * 1e3,

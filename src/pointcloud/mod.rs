@@ -860,16 +860,18 @@ fn map_fields<'a>(
     }
     // livox_ros_driver2 (fields `tag` and `line` beside it) writes its f64 `timestamp` in
     // nanoseconds, against the float-is-seconds rule.
-    let livox = ["tag", "line"]
-        .iter()
-        .all(|want| names.clone().any(|(name, _)| name.eq_ignore_ascii_case(want)));
+    let livox = ["tag", "line"].iter().all(|want| {
+        names
+            .clone()
+            .any(|(name, _)| name.eq_ignore_ascii_case(want))
+    });
     for (target, i) in out.iter_mut() {
         if *target == Target::Time
             && livox
-                && names
-                    .clone()
-                    .nth(*i)
-                    .is_some_and(|(name, _)| name.eq_ignore_ascii_case("timestamp"))
+            && names
+                .clone()
+                .nth(*i)
+                .is_some_and(|(name, _)| name.eq_ignore_ascii_case("timestamp"))
         {
             *target = Target::TimeNanos;
         }
@@ -1169,9 +1171,7 @@ fn decode_ascii(
                             push_opt(&mut cloud.intensity, Some(v.as_f64() as f32))
                         }
                         Target::Time => push_opt(&mut cloud.time, Some(v.as_seconds())),
-                        Target::TimeNanos => {
-                            push_opt(&mut cloud.time, Some(v.nanos_as_seconds()))
-                        }
+                        Target::TimeNanos => push_opt(&mut cloud.time, Some(v.nanos_as_seconds())),
                         Target::Ring => push_opt(&mut cloud.ring, Some(v.as_u16_sat())),
                         Target::Label => push_opt(&mut cloud.label, Some(v.as_u8_sat())),
                         Target::Red => colour[0] = v.as_colour(),
