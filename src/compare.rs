@@ -14,15 +14,22 @@ use std::time::Instant;
 use nalgebra::{Translation3, UnitQuaternion};
 use serde::Serialize;
 
-use crate::calib::checkerboard::{CheckerboardOptions, LidarCorners, analyse_shot, solve};
+use crate::calib::checkerboard::{
+    CheckerboardCalibration, CheckerboardError, CheckerboardOptions, LidarCorners, analyse_shot,
+    solve,
+};
 use crate::calib::session::calibrate_session;
 use crate::calib::vboard::VBoardCalibrationConfig;
+use crate::camera::{Intrinsics, LensModel, PinholeCamera};
 use crate::checkerboard::gray_f32;
 use crate::geometry::{Pose3, rotation_error_deg};
 use crate::lidar3d::Lidar3dModel;
 use crate::rig::{Rig, default_rig};
 use crate::session::Session;
-use crate::sim::checkerboard::{CheckerboardSimConfig, heldout_errors, simulate_checkerboard};
+use crate::sim::checkerboard::{
+    CheckerboardSimConfig, CheckerboardTruth, checkerboard_camera_with, heldout_errors,
+    simulate_checkerboard,
+};
 use crate::sim::{VBoardSessionConfig, simulate_vboard_session};
 
 /// One method's row of the comparison.
@@ -71,9 +78,74 @@ fn failed(name: &str, inputs: &str, seconds: f64, error: String) -> MethodResult
     }
 }
 
+/// What to compare beyond the default: another 3D LiDAR beside the Avia, another lens on the
+/// robot's camera.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CompareOptions {
+    /// A 3D LiDAR whose rows join the Avia's (`None`, or the Avia: the Avia alone). A model
+    /// whose rings cannot resolve the squares (a VLP-16) gets the many-shot panel session:
+    /// 20 shots of the 6 x 8, 100 mm board on its 1000 x 800 mm panel, and its first shot
+    /// alone.
+    pub lidar3d: Option<Lidar3dModel>,
+    /// The robot camera's lens: plumb_bob (the default rig's), or the same camera through an
+    /// equidistant lens of f = 320 px or with rational_polynomial distortion.
+    pub lens: LensModel,
+}
+
+impl Default for CompareOptions {
+    fn default() -> Self {
+        CompareOptions {
+            lidar3d: None,
+            lens: LensModel::PlumbBob,
+        }
+    }
+}
+
+/// The default rig with its camera through `lens` (the fisheye of the end-to-end tests:
+/// f = 320 px at 640x480, about 115 degrees across).
+pub fn rig_with_lens(lens: LensModel) -> Result<Rig, String> {
+    let mut rig = default_rig();
+    let camera = rig
+        .cameras
+        .first_mut()
+        .ok_or("the default rig has no camera")?;
+    let k = camera
+        .intrinsics
+        .ok_or("the default rig's camera has no intrinsics")?;
+    camera.intrinsics = Some(match lens {
+        LensModel::PlumbBob => k,
+        LensModel::Equidistant => Intrinsics::with_model(
+            320.0,
+            320.0,
+            k.cx,
+            k.cy,
+            LensModel::Equidistant,
+            &[-0.013, 0.0031, -0.0012, 0.0002],
+        )
+        .map_err(|e| e.to_string())?,
+        LensModel::RationalPolynomial => Intrinsics::with_model(
+            k.fx,
+            k.fy,
+            k.cx,
+            k.cy,
+            LensModel::RationalPolynomial,
+            checkerboard_camera_with(LensModel::RationalPolynomial)
+                .intrinsics
+                .coefficients(),
+        )
+        .map_err(|e| e.to_string())?,
+    });
+    Ok(rig)
+}
+
 /// Runs the comparison, writing the V-board session under `dir/vboard`.
 pub fn compare(seed: u64, dir: &Path) -> Result<Comparison, String> {
-    let rig: Rig = default_rig();
+    compare_with(seed, dir, &CompareOptions::default())
+}
+
+/// [`compare`] with another 3D LiDAR beside the Avia, or another lens.
+pub fn compare_with(seed: u64, dir: &Path, options: &CompareOptions) -> Result<Comparison, String> {
+    let rig: Rig = rig_with_lens(options.lens)?;
     let cam_spec = rig.cameras.first().ok_or("the default rig has no camera")?;
     let cam = cam_spec
         .model()
@@ -147,7 +219,6 @@ pub fn compare(seed: u64, dir: &Path) -> Result<Comparison, String> {
     let shot = simulate_checkerboard(&shot_config);
     let gray = gray_f32(&image::DynamicImage::ImageRgb8(shot.image.clone()));
     let board = shot.truth.board;
-    let truth_pose = shot.truth.camera_from_lidar();
     let nominal = cam_spec.base_from_camera().inverse() * mast_lidar();
     for (method, label) in [
         (
@@ -174,30 +245,171 @@ pub fn compare(seed: u64, dir: &Path) -> Result<Comparison, String> {
         )
         .and_then(|a| solve(&cam, &[a]));
         let seconds = start.elapsed().as_secs_f64();
-        methods.push(match result {
-            Ok(c) => {
-                let p = c.camera_from_lidar;
-                MethodResult {
-                    name: label.into(),
-                    inputs,
-                    heldout_rms_px: heldout_errors(&shot.truth, &cam, &shot.cloud, &p)
-                        .map(|(_, rms, _)| rms),
-                    rotation_error_deg: Some(rotation_error_deg(&p.rotation, &truth_pose.rotation)),
-                    translation_error_cm: Some(
-                        (p.translation.vector - truth_pose.translation.vector).norm() * 100.0,
-                    ),
-                    seconds,
-                    error: None,
-                }
-            }
-            Err(e) => failed(label, &inputs, seconds, e.to_string()),
-        });
+        methods.push(checkerboard_row(
+            label.into(),
+            inputs,
+            seconds,
+            result,
+            &cam,
+            &shot.truth,
+            &shot.cloud,
+        ));
+    }
+    if let Some(model) = options.lidar3d.filter(|m| *m != Lidar3dModel::Avia) {
+        methods.extend(other_lidar3d(
+            model,
+            seed,
+            &cam,
+            &base_from_camera,
+            &cam_spec.base_from_camera(),
+        ));
     }
     Ok(Comparison {
         seed,
-        camera: format!("{} ({}x{})", cam_spec.name, cam.width, cam.height),
+        camera: format!(
+            "{} ({}x{}, {})",
+            cam_spec.name,
+            cam.width,
+            cam.height,
+            cam.intrinsics.model.ros_name()
+        ),
         methods,
     })
+}
+
+/// A checkerboard calibration's row: its extrinsic against the shot's truth, held out on the
+/// shot's cloud away from the board.
+fn checkerboard_row(
+    name: String,
+    inputs: String,
+    seconds: f64,
+    result: Result<CheckerboardCalibration, CheckerboardError>,
+    cam: &PinholeCamera,
+    truth: &CheckerboardTruth,
+    cloud: &crate::pointcloud::PointCloud,
+) -> MethodResult {
+    match result {
+        Ok(c) => {
+            let p = c.camera_from_lidar;
+            let t = truth.camera_from_lidar();
+            MethodResult {
+                heldout_rms_px: heldout_errors(truth, cam, cloud, &p).map(|(_, rms, _)| rms),
+                rotation_error_deg: Some(rotation_error_deg(&p.rotation, &t.rotation)),
+                translation_error_cm: Some(
+                    (p.translation.vector - t.translation.vector).norm() * 100.0,
+                ),
+                name,
+                inputs,
+                seconds,
+                error: None,
+            }
+        }
+        Err(e) => failed(&name, &inputs, seconds, e.to_string()),
+    }
+}
+
+/// Rows for another 3D LiDAR on the mast, seen by the same camera: a sparse one (VLP-16)
+/// with 20 panel shots solved jointly and its first shot alone; a dense one with one shot of
+/// the default board, its corners fitted.
+fn other_lidar3d(
+    model: Lidar3dModel,
+    seed: u64,
+    cam: &PinholeCamera,
+    base_from_camera: &Pose3,
+    camera_nominal: &Pose3,
+) -> Vec<MethodResult> {
+    let nominal = camera_nominal.inverse() * mast_lidar();
+    let shots = if model.sparse_rings() { 20 } else { 1 };
+    let mut sims = Vec::new();
+    for k in 0..shots {
+        let mut config = if model.sparse_rings() {
+            CheckerboardSimConfig::panel_session(model, seed)
+        } else {
+            let mut c = CheckerboardSimConfig::new(model, seed);
+            c.distance_m = (1.3, 2.2);
+            c
+        };
+        config.shot = k;
+        config.camera = Some((*cam, *base_from_camera, *camera_nominal));
+        config.lidar_nominal = Some(mast_lidar());
+        sims.push(simulate_checkerboard(&config));
+    }
+    let options = CheckerboardOptions::for_model(model);
+    let start = Instant::now();
+    let mut analyses = Vec::new();
+    let mut first_error = None;
+    for (k, s) in sims.iter().enumerate() {
+        let gray = gray_f32(&image::DynamicImage::ImageRgb8(s.image.clone()));
+        match analyse_shot(
+            k,
+            cam,
+            &s.truth.board,
+            &gray,
+            &s.cloud,
+            Some(&nominal),
+            &options,
+        ) {
+            Ok(a) => analyses.push((k, a)),
+            Err(e) => {
+                first_error.get_or_insert(e.to_string());
+            }
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let row = |name: String,
+               inputs: String,
+               seconds: f64,
+               set: &[crate::calib::checkerboard::ShotAnalysis],
+               shot: usize| {
+        checkerboard_row(
+            name,
+            inputs,
+            seconds,
+            solve(cam, set),
+            cam,
+            &sims[shot].truth,
+            &sims[shot].cloud,
+        )
+    };
+    let name = model.name();
+    if analyses.is_empty() {
+        return vec![failed(
+            &format!("checkerboard ({name})"),
+            &format!("{shots} image(s) + 1 s clouds"),
+            seconds,
+            first_error.unwrap_or_else(|| "no shot".into()),
+        )];
+    }
+    let all: Vec<_> = analyses.iter().map(|(_, a)| a.clone()).collect();
+    if model.sparse_rings() {
+        vec![
+            row(
+                format!(
+                    "checkerboard on a panel, {} shots jointly ({name})",
+                    all.len()
+                ),
+                format!("{shots} images + 1 s clouds ({} read)", all.len()),
+                seconds,
+                &all,
+                analyses[0].0,
+            ),
+            row(
+                format!("checkerboard on a panel, one shot ({name})"),
+                "1 image + 1 s cloud".into(),
+                seconds / all.len() as f64,
+                &all[..1],
+                analyses[0].0,
+            ),
+        ]
+    } else {
+        vec![row(
+            format!("checkerboard, board pose fitted to all points ({name})"),
+            "1 image + 1 s cloud".into(),
+            seconds,
+            &all,
+            analyses[0].0,
+        )]
+    }
 }
 
 /// The comparison as a table.

@@ -126,6 +126,14 @@ enum Command {
     Compare {
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Another 3D LiDAR beside the Avia: a vlp-16 gets 20 shots of a board on a panel
+        /// solved jointly, and one shot alone; other models one shot of the default board.
+        #[arg(long, value_enum)]
+        lidar3d: Option<lidarcam::lidar3d::Lidar3dModel>,
+        /// The robot camera's lens: plumb_bob (the default rig's), equidistant (f = 320 px)
+        /// or rational_polynomial.
+        #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
+        camera_model: lidarcam::camera::LensModel,
         /// Where to write both simulated data sets and results (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -388,7 +396,21 @@ fn run() -> Result<()> {
         Command::Log { what } => cli::log::run(what)?,
         Command::Rig { what } => cli::rig::run(what)?,
         Command::Contour { what } => cli::contour::run(what)?,
-        Command::Compare { seed, out, json } => cli::checkerboard::run_compare(seed, out, json)?,
+        Command::Compare {
+            seed,
+            lidar3d,
+            camera_model,
+            out,
+            json,
+        } => cli::checkerboard::run_compare(
+            seed,
+            &lidarcam::compare::CompareOptions {
+                lidar3d,
+                lens: camera_model,
+            },
+            out,
+            json,
+        )?,
         Command::Sim {
             what:
                 SimCommand::Intrinsics {

@@ -875,6 +875,8 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
         let name = unique_name(&sanitize(&frame), "lidar3d", &mut taken);
         let has_ring = cloud.fields.iter().any(|f| f.name == "ring");
         let model = match (has_ring, cloud.height) {
+            // 16 rings: most often a VLP-16, whose board is found by its panel.
+            (true, 16) => Lidar3dModel::Vlp16,
             (true, h) if h >= 64 => Lidar3dModel::Spinning128,
             (true, _) => Lidar3dModel::Spinning32,
             (false, _) => Lidar3dModel::Avia,

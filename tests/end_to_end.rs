@@ -64,19 +64,12 @@ fn five_seeds_meet_the_accuracy_targets() {
 #[test]
 fn a_fisheye_camera_meets_the_same_targets() {
     let _exclusive = crate::common::cpu_exclusive();
-    use lidarcam::camera::{Intrinsics, LensModel};
-    let mut rig = common::rig();
-    let k = rig.cameras[0].intrinsics.unwrap();
-    rig.cameras[0].intrinsics = Some(
-        Intrinsics::with_model(
-            320.0,
-            320.0,
-            k.cx,
-            k.cy,
-            LensModel::Equidistant,
-            &[-0.013, 0.0031, -0.0012, 0.0002],
-        )
-        .unwrap(),
+    use lidarcam::camera::LensModel;
+    // The default rig with its camera behind the fisheye (`compare --camera-model equidistant`).
+    let rig = lidarcam::compare::rig_with_lens(LensModel::Equidistant).unwrap();
+    assert_eq!(
+        rig.cameras[0].intrinsics.unwrap().model,
+        LensModel::Equidistant
     );
     let reports: Vec<VBoardReport> = (1..=5)
         .map(|seed| {

@@ -787,7 +787,12 @@ fn append(cloud: &mut PointCloud, frame: PointCloud, path: &std::path::Path) -> 
 }
 
 /// `lidarcam compare`.
-pub fn run_compare(seed: u64, out: Option<PathBuf>, json: bool) -> Result<()> {
+pub fn run_compare(
+    seed: u64,
+    options: &lidarcam::compare::CompareOptions,
+    out: Option<PathBuf>,
+    json: bool,
+) -> Result<()> {
     let start = Instant::now();
     let (dir, _temp) = match out {
         Some(d) => (d, None),
@@ -798,7 +803,7 @@ pub fn run_compare(seed: u64, out: Option<PathBuf>, json: bool) -> Result<()> {
         }
     };
     std::fs::create_dir_all(&dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
-    let c = lidarcam::compare::compare(seed, &dir).map_err(|e| anyhow!(e))?;
+    let c = lidarcam::compare::compare_with(seed, &dir, options).map_err(|e| anyhow!(e))?;
     if json {
         let mut v = serde_json::to_value(&c)?;
         v["total_seconds"] = start.elapsed().as_secs_f64().into();

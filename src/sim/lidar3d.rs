@@ -299,7 +299,9 @@ mod tests {
         // ring 0 (-15 degrees), laser 1 ring 8 (+1), laser 2 ring 1 (-13), ...
         for (&r, &t) in rings.iter().zip(times).take(2000) {
             let in_cycle = t.rem_euclid(55.296e-6);
-            let expected_laser = (in_cycle / 2.304e-6).round() as usize;
+            // (24 slots of 2.304 us make a cycle; a time a rounding short of the next cycle
+            // is slot 0.)
+            let expected_laser = (in_cycle / 2.304e-6).round() as usize % 24;
             let ring_of = [0u16, 8, 1, 9, 2, 10, 3, 11, 4, 12, 5, 13, 6, 14, 7, 15];
             assert_eq!(ring_of[expected_laser], r, "time {t}");
         }
