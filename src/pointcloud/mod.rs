@@ -508,6 +508,85 @@ fn extend_opt<T: Copy>(v: &mut Option<Vec<T>>, other: &Option<Vec<T>>) {
     }
 }
 
+/// One field of packed point records, as a ROS `sensor_msgs/PointField` describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PackedField<'a> {
+    pub name: &'a str,
+    /// Byte offset within a record.
+    pub offset: u32,
+    /// PointField's datatype: 1 INT8, 2 UINT8, 3 INT16, 4 UINT16, 5 INT32, 6 UINT32,
+    /// 7 FLOAT32, 8 FLOAT64.
+    pub datatype: u8,
+    pub count: u32,
+}
+
+/// Decodes `points` packed records of `point_step` bytes (a `PointCloud2`'s data, rows one
+/// after another) with the fields the names in the module docs map, as the PCD reader does:
+/// the same field names, the same time rules (livox_ros_driver2's f64 nanoseconds included).
+/// `name` names the source in errors (a topic and stamp). Fields of an unknown datatype, or
+/// that end past the record, are skipped; x, y and z must be there.
+pub fn from_packed(
+    name: &str,
+    fields: &[PackedField<'_>],
+    data: &[u8],
+    point_step: usize,
+    points: usize,
+    big_endian: bool,
+) -> Result<PointCloud, CloudError> {
+    let scalar = |f: &PackedField<'_>| -> Option<Scalar> {
+        let s = match f.datatype {
+            1 => Scalar::I8,
+            2 => Scalar::U8,
+            3 => Scalar::I16,
+            4 => Scalar::U16,
+            5 => Scalar::I32,
+            6 => Scalar::U32,
+            7 => Scalar::F32,
+            8 => Scalar::F64,
+            _ => return None,
+        };
+        (f.count >= 1 && f.offset as usize + s.size() <= point_step).then_some(s)
+    };
+    let targets = map_fields(name, fields.iter().map(|f| (f.name, scalar(f).is_some())))?;
+    if points as u64 > pcd::MAX_CLOUD_POINTS {
+        return Err(CloudError::HeaderTooLarge {
+            file: name.to_string(),
+            what: "points",
+            claimed: points as u64,
+            limit: pcd::MAX_CLOUD_POINTS,
+        });
+    }
+    let needed = points.checked_mul(point_step);
+    if needed.is_none_or(|n| n > data.len()) {
+        return Err(CloudError::Truncated {
+            file: name.to_string(),
+            offset: 0,
+            what: format!("{points} points of {point_step} bytes"),
+            expected_bytes: needed.map_or(u64::MAX, |n| n as u64),
+            available_bytes: data.len() as u64,
+        });
+    }
+    let cols: Vec<Column> = targets
+        .iter()
+        .filter_map(|&(target, i)| {
+            let f = &fields[i];
+            Some(Column {
+                target,
+                scalar: scalar(f)?,
+                base: f.offset as usize,
+                stride: point_step,
+            })
+        })
+        .collect();
+    decode_columns(data, points, &cols, big_endian).ok_or(CloudError::Truncated {
+        file: name.to_string(),
+        offset: 0,
+        what: format!("{points} points of {point_step} bytes"),
+        expected_bytes: (points * point_step) as u64,
+        available_bytes: data.len() as u64,
+    })
+}
+
 /// Reads a `.pcd` or `.ply` file (extension matched case-insensitively); see
 /// [`pcd::parse_pcd`] and [`ply::parse_ply`] for what is accepted.
 pub fn read_cloud(path: &Path) -> Result<PointCloud, CloudError> {
@@ -1264,6 +1343,74 @@ fn write_float32(out: &mut Vec<u8>, v: f32) {
 
 #[cfg(test)]
 mod tests {
+    /// livox_ros_driver2's PointXYZRTLT record as a PointCloud2 packs it (26 bytes: x y z
+    /// intensity f32, tag u8, line u8, timestamp f64 ns), and a velodyne one with a padding
+    /// gap, read back; a short buffer and a missing z are refused naming the source.
+    #[test]
+    fn packed_records_decode_like_the_drivers_write_them() {
+        let f = |name, offset, datatype| PackedField {
+            name,
+            offset,
+            datatype,
+            count: 1,
+        };
+        let livox = [
+            f("x", 0, 7),
+            f("y", 4, 7),
+            f("z", 8, 7),
+            f("intensity", 12, 7),
+            f("tag", 16, 2),
+            f("line", 17, 2),
+            f("timestamp", 18, 8),
+        ];
+        let mut data = Vec::new();
+        for k in 0..3u8 {
+            for v in [1.0f32 + k as f32, 2.0, 3.0, 40.0 + k as f32] {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+            data.extend_from_slice(&[0x10, k]);
+            data.extend_from_slice(&(1.7e18 + k as f64 * 1e6).to_le_bytes());
+        }
+        let c = from_packed("/livox/lidar", &livox, &data, 26, 3, false).unwrap();
+        assert_eq!(c.len(), 3);
+        assert_eq!(c.points[2], Point3::new(3.0, 2.0, 3.0));
+        assert_eq!(c.intensity.as_ref().unwrap()[1], 41.0);
+        assert_eq!(c.ring.as_ref().unwrap(), &vec![0, 1, 2]);
+        let t = c.time.as_ref().unwrap();
+        assert!(
+            (t[0] - 1.7e9).abs() < 1e-6 && ((t[2] - t[0]) - 2e-3).abs() < 1e-6,
+            "{t:?}"
+        );
+        // Velodyne: x y z, 4 bytes of padding, intensity, ring u16, time f32 seconds.
+        let velodyne = [
+            f("x", 0, 7),
+            f("y", 4, 7),
+            f("z", 8, 7),
+            f("intensity", 16, 7),
+            f("ring", 20, 4),
+            f("time", 24, 7),
+        ];
+        let mut v = vec![0u8; 32];
+        v[0..4].copy_from_slice(&5.0f32.to_le_bytes());
+        v[20..22].copy_from_slice(&7u16.to_le_bytes());
+        v[24..28].copy_from_slice(&0.025f32.to_le_bytes());
+        let c = from_packed("/velodyne_points", &velodyne, &v, 32, 1, false).unwrap();
+        assert_eq!((c.points[0].x, c.ring.as_ref().unwrap()[0]), (5.0, 7));
+        assert!((c.time.as_ref().unwrap()[0] - 0.025).abs() < 1e-7);
+        // Two records claimed, one there.
+        let err = from_packed("/velodyne_points", &velodyne, &v, 32, 2, false).unwrap_err();
+        assert!(
+            matches!(err, CloudError::Truncated { .. })
+                && err.to_string().contains("/velodyne_points"),
+            "{err}"
+        );
+        let err = from_packed("/x", &velodyne[..2], &v, 32, 1, false).unwrap_err();
+        assert!(
+            matches!(err, CloudError::MissingField { field: "z", .. }),
+            "{err}"
+        );
+    }
+
     use super::*;
 
     fn sample() -> PointCloud {
