@@ -149,7 +149,15 @@ pub struct Odometry {
     distance: f64,
     /// Frames whose clock did not move (repeated frames): not integrated twice.
     pub repeated_frames: u64,
+    /// Frames dropped as forged by line noise (see [`Odometry::update`]).
+    pub implausible_frames: u64,
+    /// A frame held by [`Odometry::update`] until the next one confirms it.
+    pending: Option<(BasicSensorData, Option<InertialData>)>,
 }
+
+/// The most a wheel may travel between two frames before the frame is held for confirmation:
+/// 0.1 m, seven times what a Kobuki at its 0.7 m/s covers in its 20 ms frame period.
+pub const MAX_FRAME_TRAVEL_M: f64 = 0.1;
 
 #[derive(Debug, Clone, Copy)]
 struct Last {
@@ -179,6 +187,8 @@ impl Odometry {
             twist_cov: nalgebra::Matrix2::zeros(),
             distance: 0.0,
             repeated_frames: 0,
+            implausible_frames: 0,
+            pending: None,
         }
     }
 
@@ -198,10 +208,60 @@ impl Odometry {
     pub fn resume(&mut self) {
         self.last = None;
         self.gyro_zero = None;
+        self.pending = None;
     }
 
     /// Integrates one frame.
+    ///
+    /// A frame whose wheels moved more than [`MAX_FRAME_TRAVEL_M`] since the last one is held
+    /// until the next frame says which it is: a real jump (after frames lost on the line; the
+    /// next frame is near it) is integrated, a frame forged by line noise that passed the 8-bit
+    /// checksum (its counters random; the next frame is near the last one) is dropped and
+    /// counted in `implausible_frames`. Its timestamp is random too, so no speed limit over its
+    /// own dt could tell.
     pub fn update(
+        &mut self,
+        basic: &BasicSensorData,
+        inertial: Option<&InertialData>,
+    ) -> OdomEstimate {
+        let Some(last) = self.last else {
+            return self.integrate(basic, inertial);
+        };
+        let tpm = self.config.ticks_per_metre;
+        let travel = |b: &BasicSensorData, left: u16, right: u16| {
+            tick_delta(b.left_encoder, left)
+                .unsigned_abs()
+                .max(tick_delta(b.right_encoder, right).unsigned_abs()) as f64
+                / tpm
+        };
+        let far_from_last = travel(basic, last.left, last.right) > MAX_FRAME_TRAVEL_M;
+        match self.pending.take() {
+            Some((held, held_inertial)) => {
+                let near_held =
+                    travel(basic, held.left_encoder, held.right_encoder) <= MAX_FRAME_TRAVEL_M;
+                if !far_from_last {
+                    // The held frame was the odd one out.
+                    self.implausible_frames += 1;
+                } else if near_held {
+                    self.integrate(&held, held_inertial.as_ref());
+                } else {
+                    // Far from both: hold this one instead.
+                    self.implausible_frames += 1;
+                    self.pending = Some((*basic, inertial.copied()));
+                    return self.estimate();
+                }
+            }
+            None if far_from_last => {
+                self.pending = Some((*basic, inertial.copied()));
+                return self.estimate();
+            }
+            None => {}
+        }
+        self.integrate(basic, inertial)
+    }
+
+    /// Integrates one frame that has passed [`Self::update`]'s check.
+    fn integrate(
         &mut self,
         basic: &BasicSensorData,
         inertial: Option<&InertialData>,
@@ -336,6 +396,36 @@ mod tests {
             right_encoder: right,
             ..Default::default()
         }
+    }
+
+    /// A frame forged by line noise (random counters) is dropped; a real jump after lost
+    /// frames (confirmed by the next frame) is integrated.
+    #[test]
+    fn a_forged_frame_is_dropped_and_a_real_jump_is_kept() {
+        let config = OdometryConfig::kobuki();
+        let tpm = config.ticks_per_metre;
+        let frame = |t: u16, l: f64, r: f64| BasicSensorData {
+            timestamp_ms: t,
+            left_encoder: ((l * tpm).round() as i64).rem_euclid(65536) as u16,
+            right_encoder: ((r * tpm).round() as i64).rem_euclid(65536) as u16,
+            ..BasicSensorData::default()
+        };
+        let mut o = Odometry::new(OdometryConfig {
+            heading: HeadingSource::Encoders,
+            ..config
+        });
+        o.update(&frame(0, 0.0, 0.0), None);
+        o.update(&frame(20, 0.01, 0.01), None);
+        // Forged: 2 m of travel and a random clock; the next frame is 1 cm on from the last.
+        o.update(&frame(41_000, 2.0, -1.5), None);
+        let e = o.update(&frame(40, 0.02, 0.02), None);
+        assert_eq!(o.implausible_frames, 1);
+        assert!((e.x_m - 0.02).abs() < 1e-3, "{e:?}");
+        // A real jump: 0.5 m while frames were lost, then 1 cm on from there.
+        o.update(&frame(1040, 0.52, 0.52), None);
+        let e = o.update(&frame(1060, 0.53, 0.53), None);
+        assert_eq!(o.implausible_frames, 1);
+        assert!((e.x_m - 0.53).abs() < 1e-3, "{e:?}");
     }
 
     #[test]
