@@ -70,6 +70,65 @@ impl LensModel {
     }
 }
 
+/// How a camera turns linear light into its 8-bit pixel values. Real cameras encode with
+/// (about) the sRGB curve, so a pixel that an edge half covers is not half way between the two
+/// sides' values; a detector that measures coverage must undo the curve first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ToneCurve {
+    /// Values linear in light (the simulator's `--camera linear`, raw sensor data).
+    #[default]
+    Linear,
+    /// The sRGB transfer function (IEC 61966-2-1): what cameras and JPEG files carry.
+    Srgb,
+}
+
+impl ToneCurve {
+    /// The name in rig files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            ToneCurve::Linear => "linear",
+            ToneCurve::Srgb => "srgb",
+        }
+    }
+
+    /// Linear light in [0, 1] to the encoded value in [0, 1].
+    pub fn encode(self, linear: f64) -> f64 {
+        match self {
+            ToneCurve::Linear => linear,
+            ToneCurve::Srgb => {
+                let x = linear.clamp(0.0, 1.0);
+                if x <= 0.003_130_8 {
+                    12.92 * x
+                } else {
+                    1.055 * x.powf(1.0 / 2.4) - 0.055
+                }
+            }
+        }
+    }
+
+    /// The encoded value in [0, 1] back to linear light in [0, 1].
+    pub fn decode(self, value: f64) -> f64 {
+        match self {
+            ToneCurve::Linear => value,
+            ToneCurve::Srgb => {
+                let v = value.clamp(0.0, 1.0);
+                if v <= 0.040_45 {
+                    v / 12.92
+                } else {
+                    ((v + 0.055) / 1.055).powf(2.4)
+                }
+            }
+        }
+    }
+
+    /// Each 8-bit value's linear light on the same 0-255 scale: a table, as detectors look up
+    /// every pixel.
+    pub fn linear_table(self) -> [f64; 256] {
+        std::array::from_fn(|i| 255.0 * self.decode(i as f64 / 255.0))
+    }
+}
+
 /// The most coefficients a model has.
 pub const MAX_COEFFICIENTS: usize = 8;
 

@@ -11,8 +11,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::values::{
-    MAX_FPS, MAX_RUN_SECONDS, MAX_SIM_SECONDS, board_size, count_in, lens_model, number_in,
-    positive_up_to,
+    MAX_FPS, MAX_RUN_SECONDS, MAX_SIM_SECONDS, board_size, camera_profile, count_in, lens_model,
+    number_in, positive_up_to,
 };
 
 /// Most board poses of a simulated or demo session.
@@ -267,6 +267,11 @@ enum SimCommand {
         /// of the same robot with `sim drive --rig`.
         #[arg(long)]
         as_built_rig: Option<PathBuf>,
+        /// The camera: `linear` (values linear in light) or `realistic` (auto exposure,
+        /// vignetting, the sRGB tone curve, noise after it; calibrate with a rig whose camera
+        /// says `tone_curve = "srgb"`). Session images only; a log's frames stay linear.
+        #[arg(long, value_parser = camera_profile, default_value = "linear")]
+        camera: lidarcam::sim::camera::CameraProfile,
         /// With --log: print one JSON object about the log.
         #[arg(long)]
         json: bool,
@@ -276,18 +281,29 @@ enum SimCommand {
 #[derive(Subcommand)]
 enum CalibrateCommand {
     /// The 3D LiDAR to the camera from single shots of a checkerboard (one cloud and one
-    /// image each; several shots are solved jointly).
+    /// image each; several shots are solved jointly), from files or from a log.
+    #[command(group = clap::ArgGroup::new("checkerboard_input").args(["cloud", "log"]).required(true))]
     Checkerboard {
         #[arg(long)]
         rig: PathBuf,
         /// A shot's point cloud (PCD or PLY); frames of one shot separated by commas are merged.
-        #[arg(long, num_args = 1.., required = true)]
+        #[arg(long, num_args = 1.., requires = "image")]
         cloud: Vec<String>,
         /// A shot's camera image, in the order of the clouds.
-        #[arg(long, num_args = 1.., required = true)]
+        #[arg(long, num_args = 1.., requires = "cloud")]
         image: Vec<PathBuf>,
+        /// A log (MCAP, rosbag2 directory or .db3, ROS 1 bag) holding the 3D LiDAR's
+        /// PointCloud2 and the camera's frames on the rig's topics; the shots are taken at --at.
+        #[arg(long, requires = "at", conflicts_with_all = ["cloud", "image"])]
+        log: Option<PathBuf>,
+        /// With --log: the shots' times, seconds, comma-separated: header stamps on the log's
+        /// clock, or, below the log's start, seconds from its start. Each shot takes the cloud
+        /// and the frame nearest its time (within 1 s).
+        #[arg(long, value_delimiter = ',', num_args = 1.., requires = "log")]
+        at: Vec<f64>,
         /// Use only the first S seconds of each shot's cloud (per-point time needed; at most
-        /// 3600).
+        /// 3600). With --log: merge every cloud stamped from the shot's time to S seconds
+        /// after it (an Avia's one message holds too few points).
         #[arg(long, value_parser = positive_up_to(MAX_SIM_SECONDS))]
         window: Option<f64>,
         /// Where the LiDAR's 3D corners come from: the pattern fitted to all board points
@@ -439,6 +455,8 @@ fn run() -> Result<()> {
                     rig,
                     cloud,
                     image,
+                    log,
+                    at,
                     window,
                     lidar_corners,
                     out,
@@ -446,8 +464,13 @@ fn run() -> Result<()> {
                 },
         } => cli::checkerboard::run_calibrate_checkerboard(
             rig,
-            cloud,
-            image,
+            match log {
+                Some(log) => cli::checkerboard::ShotInput::Log { log, at },
+                None => cli::checkerboard::ShotInput::Files {
+                    clouds: cloud,
+                    images: image,
+                },
+            },
             window,
             lidar_corners,
             out,
@@ -660,6 +683,7 @@ fn run() -> Result<()> {
                     as_built_rig,
                     log,
                     fps,
+                    camera,
                     json,
                 },
         } => {
@@ -683,6 +707,7 @@ fn run() -> Result<()> {
             cfg.lidar_model = lidar_model;
             cfg.lidar_noise = noise;
             cfg.perturb_mounting = !exact_mounting;
+            cfg.camera_profile = camera;
             if poses == 0 {
                 bail!("--poses must be at least 1");
             }

@@ -224,6 +224,11 @@ pub struct CameraSpec {
     /// saved from it stands alone).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intrinsics_file: Option<PathBuf>,
+    /// How the camera encodes light: `srgb` (what cameras and JPEG files carry) or `linear`
+    /// (the default: linear data, as the simulator's `--camera linear` writes). The V-board's
+    /// sub-pixel edges measure how much of a pixel the board covers, which needs linear light.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tone_curve: Option<crate::camera::ToneCurve>,
     /// Pose of the camera's optical frame on the base (nominal).
     pub base_from_camera: PoseRecord,
     /// Where frames come from when recording: a folder of PNG or JPEG images (played in name

@@ -801,6 +801,7 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
             height,
             intrinsics,
             intrinsics_file: None,
+            tone_curve: None,
             base_from_camera,
             source: None,
             fps: None,

@@ -571,6 +571,42 @@ fn compare_reports_every_method_with_its_fields() {
     );
 }
 
+/// `compare --camera-model equidistant --lidar3d vlp-32c`: the robot camera behind the
+/// fisheye for every method, and the other LiDAR's row beside the Avia's, each against truth.
+#[test]
+fn compare_through_a_fisheye_with_another_lidar() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let (ok, out, err) = lidarcam(&[
+        "compare",
+        "--seed",
+        "3",
+        "--camera-model",
+        "equidistant",
+        "--lidar3d",
+        "vlp-32c",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["camera"].as_str().unwrap().contains("equidistant"), "{v}");
+    let methods = v["methods"].as_array().unwrap();
+    let row = |part: &str| {
+        methods
+            .iter()
+            .filter(|m| m["name"].as_str().unwrap().contains(part))
+            .collect::<Vec<_>>()
+    };
+    let six_dof = row("vboard 6-DoF");
+    assert_eq!(six_dof.len(), 2, "{v}");
+    let vlp = row("vlp-32c");
+    assert!(!vlp.is_empty(), "{v}");
+    for m in six_dof.iter().chain(&vlp).chain(&row("fitted")) {
+        assert!(m["error"].is_null(), "{m}");
+        assert!(m["rotation_error_deg"].as_f64().unwrap() < 0.3, "{m}");
+        assert!(m["translation_error_cm"].as_f64().unwrap() < 2.0, "{m}");
+    }
+}
+
 #[test]
 fn camera_border_board_gives_true_corners_only() {
     let _exclusive = crate::common::cpu_exclusive();
@@ -879,4 +915,148 @@ fn calibrate_checkerboard_reports_shots_one_by_one_and_leaves_out_a_bad_one() {
         images[2].as_str(),
     ]);
     assert!(!ok && err.contains("camera image"), "{err}");
+}
+
+/// `calibrate checkerboard --log LOG --at ...`: each shot takes the cloud and the frame
+/// nearest its time from a log (decoys of other poses 2 s away, times given from the log's
+/// start), gives the same extrinsic as the shots' files, and a time with no data near it is
+/// left out with its reason.
+#[test]
+fn calibrate_checkerboard_takes_its_shots_from_a_log() {
+    use lidarcam::log::convert::{cloud_msg, png_frame_msg};
+    use lidarcam::log::mcap_log::LogWriter;
+
+    let _exclusive = crate::common::cpu_exclusive();
+    let shots: Vec<CheckerboardShot> = (0..4)
+        .map(|k| {
+            let mut config = CheckerboardSimConfig::panel_session(Lidar3dModel::Vlp16, 11);
+            config.samples_per_side = 2;
+            config.shot = k;
+            simulate_checkerboard(&config)
+        })
+        .collect();
+    let dirs: Vec<PathBuf> = shots
+        .iter()
+        .enumerate()
+        .map(|(k, s)| shot_dir(&format!("log-{k}"), s))
+        .collect();
+    let rig = &shots[0].rig;
+    let cloud_topic = rig.lidar3d.as_ref().unwrap().topic();
+    let image_topic = rig.cameras[0].topics().compressed;
+    let log_dir = std::env::temp_dir().join(format!("lidarcam-cb-{}-log", std::process::id()));
+    std::fs::create_dir_all(&log_dir).unwrap();
+    std::fs::copy(dirs[0].join("truth.toml"), log_dir.join("truth.toml")).unwrap();
+    let log = log_dir.join("shots.mcap");
+    let start = 1_700_000_000.0;
+    let mut w = LogWriter::create(&log).unwrap();
+    let ns = |t: f64| (t * 1e9).round() as u64;
+    for k in 0..4 {
+        // Shot k at 4k s, a decoy of the next pose 2 s later.
+        for (t, s) in [
+            (4.0 * k as f64, &shots[k]),
+            (4.0 * k as f64 + 2.0, &shots[(k + 1) % 4]),
+        ] {
+            let t = start + t;
+            w.write(&cloud_topic, ns(t), &cloud_msg(&s.cloud, t, "velodyne"))
+                .unwrap();
+            let frame = png_frame_msg(&s.image, t + 0.04, "camera").unwrap();
+            w.write(&image_topic, ns(t + 0.05), &frame).unwrap();
+        }
+    }
+    w.finish().unwrap();
+
+    let rig_path = dirs[0].join("rig.toml").display().to_string();
+    let out = log_dir.join("calibrated-rig.toml").display().to_string();
+    let log_arg = log.display().to_string();
+    let (ok, stdout, err) = lidarcam(&[
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        &rig_path,
+        "--log",
+        &log_arg,
+        "--at",
+        "0.3,4,8.2,1700000012,100",
+        "--out",
+        &out,
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let used = v["shots_used"].as_array().unwrap();
+    assert!(used.len() >= 3 && !used.contains(&4.into()), "{v}");
+    let dropped = v["dropped"].as_array().unwrap();
+    let last = dropped.last().unwrap();
+    assert_eq!(last["shot"], 4, "{v}");
+    let reason = last["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("no cloud") && reason.contains("--at 100"),
+        "{reason}"
+    );
+    for s in v["shots"].as_array().unwrap() {
+        let k = s["shot"].as_u64().unwrap() as usize;
+        let t = s["time_s"].as_f64().unwrap();
+        assert!((t - (start + [0.3, 4.0, 8.2, 12.0][k])).abs() < 1e-6, "{s}");
+        let stamp = s["cloud_stamps"][0].as_f64().unwrap();
+        assert!((stamp - (start + 4.0 * k as f64)).abs() < 1e-6, "{s}");
+        let frame = s["image_stamp"].as_f64().unwrap();
+        assert!(
+            (frame - (start + 4.0 * k as f64 + 0.04)).abs() < 1e-6,
+            "{s}"
+        );
+    }
+    assert_eq!(v["log"]["format"], "mcap", "{v}");
+    assert!(v["rotation_error_deg"].as_f64().unwrap() < 0.3, "{v}");
+    assert!(v["translation_error_cm"].as_f64().unwrap() < 2.0, "{v}");
+
+    // The same shots from their files: the same extrinsic.
+    let mut args = vec![
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig_path.as_str(),
+        "--json",
+    ];
+    let clouds: Vec<String> = dirs
+        .iter()
+        .map(|d| d.join("cloud.pcd").display().to_string())
+        .collect();
+    let images: Vec<String> = dirs
+        .iter()
+        .map(|d| d.join("image.png").display().to_string())
+        .collect();
+    args.push("--cloud");
+    args.extend(clouds.iter().map(String::as_str));
+    args.push("--image");
+    args.extend(images.iter().map(String::as_str));
+    let (ok, stdout, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    let files: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(files["shots_used"], v["shots_used"], "{files}");
+    for key in ["translation_m", "quaternion_xyzw"] {
+        let a = v["extrinsic"][key].as_array().unwrap();
+        let b = files["extrinsic"][key].as_array().unwrap();
+        for (a, b) in a.iter().zip(b) {
+            let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+            assert!((a - b).abs() < 1e-6, "{key}: log {a}, files {b}");
+        }
+    }
+
+    // One shot with nothing near its time is an error, not a calibration.
+    let (ok, _, err) = lidarcam(&[
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        &rig_path,
+        "--log",
+        &log_arg,
+        "--at",
+        "100",
+        "--out",
+        &out,
+    ]);
+    assert!(!ok && err.contains("no cloud on"), "{err}");
+    for d in dirs.iter().chain([&log_dir]) {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }

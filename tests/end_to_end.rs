@@ -84,6 +84,26 @@ fn a_fisheye_camera_meets_the_same_targets() {
     assert_targets(&reports, 12);
 }
 
+/// The same targets through a realistic camera (auto exposure, vignetting, the sRGB tone
+/// curve, noise after the curve), calibrated with a rig whose camera says so
+/// (`tone_curve = "srgb"`), on the seed that lost every pose before (7301) and two others.
+#[test]
+fn a_camera_with_the_srgb_tone_curve_meets_the_same_targets() {
+    let _exclusive = crate::common::cpu_exclusive();
+    let mut rig = crate::common::rig();
+    rig.cameras[0].tone_curve = Some(lidarcam::camera::ToneCurve::Srgb);
+    let reports: Vec<VBoardReport> = [7301, 1, 2]
+        .into_iter()
+        .map(|seed| {
+            let mut config = lidarcam::sim::VBoardSessionConfig::new(15, seed);
+            config.camera_profile = lidarcam::sim::camera::CameraProfile::Realistic;
+            let sim = lidarcam::sim::simulate_vboard_session(&rig, &config).unwrap();
+            calibrate_simulated(&sim, &rig, &format!("e2e-srgb-{seed}"))
+        })
+        .collect();
+    assert_targets(&reports, 13);
+}
+
 /// Issue 2's targets on the median over the reports' seeds, and at least `min_poses` of 15
 /// poses used in each.
 fn assert_targets(reports: &[VBoardReport], min_poses: usize) {

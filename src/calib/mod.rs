@@ -1,4 +1,5 @@
 pub mod checkerboard;
+pub mod checkerboard_log;
 pub mod extrinsic;
 pub mod from_log;
 pub mod homography;

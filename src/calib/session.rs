@@ -38,8 +38,14 @@ pub enum SessionCalibrationError {
         needed: usize,
         details: String,
     },
-    #[error("{lidars} of the session's LiDARs could not be calibrated:\n{details}")]
-    Failed { lidars: usize, details: String },
+    #[error("{lidars} of the session's LiDARs could not be calibrated:\n{details}{skipped}")]
+    Failed {
+        lidars: usize,
+        details: String,
+        /// Why each pose left out was left out (empty when none was), so that "0 usable
+        /// poses" comes with its causes.
+        skipped: String,
+    },
 }
 
 /// A pose left out, and why.
@@ -204,7 +210,10 @@ pub fn calibrate_poses(
             &pose.image,
             board,
             camera.as_ref(),
-            &ImageDetectorConfig::default(),
+            &ImageDetectorConfig {
+                tone_curve: cam_spec.tone_curve.unwrap_or_default(),
+                ..ImageDetectorConfig::default()
+            },
         ) {
             Ok(d) => images.push((pose.index, d)),
             Err(e) => skipped.push(SkippedPose {
@@ -312,6 +321,18 @@ pub fn calibrate_poses(
                 .map(|f| format!("  {}", f.reason))
                 .collect::<Vec<_>>()
                 .join("\n"),
+            skipped: if skipped.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "\nposes left out:\n{}",
+                    skipped
+                        .iter()
+                        .map(|s| format!("  pose {} ({}): {}", s.pose, s.sensor, s.reason))
+                        .collect::<Vec<_>>()
+                        .join("\n")
+                )
+            },
         });
     }
     let proportion_factor = proportion_factors(

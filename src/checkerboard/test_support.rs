@@ -535,6 +535,8 @@ pub(crate) struct CameraScene {
     pub hands: Vec<Hand>,
     /// JPEG round trip at this quality after the noise (the image is quantised to 8 bits).
     pub jpeg_quality: Option<u8>,
+    /// The camera's tone curve, applied to the light after the blur and before the noise.
+    pub tone_curve: crate::camera::ToneCurve,
 }
 
 /// A room-like background: wall with a gradient and floor with tile lines.
@@ -606,6 +608,11 @@ pub(crate) fn render_camera(
         let sharp =
             ImageBuffer::<Luma<f32>, _>::from_raw(w as u32, h as u32, img).expect("size matches");
         img = imageproc::filter::gaussian_blur_f32(&sharp, scene.blur_sigma as f32).into_raw();
+    }
+    if scene.tone_curve != crate::camera::ToneCurve::Linear {
+        for v in img.iter_mut() {
+            *v = scene.tone_curve.encode(*v as f64) as f32;
+        }
     }
     let out = finish(img, w, h, scene.noise_sigma, rng);
     match scene.jpeg_quality {

@@ -25,6 +25,8 @@ struct Eval {
     max_px: f64,
     /// Truth indices found.
     found: Vec<(i32, i32)>,
+    /// Each found corner's error, detected minus truth.
+    errors: Vec<((i32, i32), Vector2<f64>)>,
 }
 
 fn evaluate(det: &Detection, truth: &[((i32, i32), Vector2<f64>)]) -> Eval {
@@ -68,6 +70,7 @@ fn evaluate(det: &Detection, truth: &[((i32, i32), Vector2<f64>)]) -> Eval {
     let mut sq = 0.0;
     let mut max_px: f64 = 0.0;
     let mut found = Vec::new();
+    let mut errors = Vec::new();
     for c in &det.corners {
         let idx = truth_placement.map(|p| p.map(c.grid));
         match idx.and_then(|i| truth.iter().find(|t| t.0 == i)) {
@@ -77,6 +80,7 @@ fn evaluate(det: &Detection, truth: &[((i32, i32), Vector2<f64>)]) -> Eval {
                     false_corners += 1;
                 } else {
                     found.push(t.0);
+                    errors.push((t.0, c.pixel.coords - t.1));
                 }
                 sq += e * e;
                 max_px = max_px.max(e);
@@ -90,6 +94,7 @@ fn evaluate(det: &Detection, truth: &[((i32, i32), Vector2<f64>)]) -> Eval {
         rms_px: (sq / det.corners.len().max(1) as f64).sqrt(),
         max_px,
         found,
+        errors,
     }
 }
 
@@ -1046,12 +1051,18 @@ struct PhotoEffects {
     glare: bool,
     jpeg_quality: Option<u8>,
     hands: usize,
+    /// The sRGB tone curve on the light (a real camera's), instead of linear values.
+    srgb: bool,
+    /// No sensor noise (to isolate what another effect does).
+    noiseless: bool,
 }
 
 const CLEAN: PhotoEffects = PhotoEffects {
     glare: false,
     jpeg_quality: None,
     hands: 0,
+    srgb: false,
+    noiseless: false,
 };
 
 /// Outcome of one photo-like render against the truth.
@@ -1096,8 +1107,13 @@ fn photo_case(seed: u64, fx: PhotoEffects) -> PhotoOutcome {
     let scene = CameraScene {
         boards: vec![pb],
         clutter: clutter(&mut rng, cam.w, cam.h, 15),
-        noise_sigma: 2.0 / 255.0,
+        noise_sigma: if fx.noiseless { 0.0 } else { 2.0 / 255.0 },
         blur_sigma: 0.8,
+        tone_curve: if fx.srgb {
+            crate::camera::ToneCurve::Srgb
+        } else {
+            crate::camera::ToneCurve::Linear
+        },
         glare: if fx.glare { vec![glare] } else { vec![] },
         hands: hands.iter().take(fx.hands).cloned().collect(),
         jpeg_quality: fx.jpeg_quality,
@@ -1181,6 +1197,7 @@ fn photo_effects_survey() {
                 glare: true,
                 jpeg_quality: Some(75),
                 hands: 2,
+                ..CLEAN
             },
         ),
     ];
@@ -1280,6 +1297,50 @@ fn jpeg_artefacts_keep_corners_within_one_and_a_half_clean_errors() {
     assert!(max < 0.3, "max {max:.3} px");
 }
 
+/// The sRGB tone curve a real camera applies moves no corner: on the same noiseless renders,
+/// the corners found with the curve are those found in linear light to within 0.05 px on
+/// average (a saddle's position is where its two edges cross, and a monotone curve keeps every
+/// edge where it is), and every corner is still found.
+#[test]
+fn corners_are_unbiased_under_the_srgb_tone_curve() {
+    let linear = PhotoEffects {
+        noiseless: true,
+        ..CLEAN
+    };
+    let srgb = PhotoEffects {
+        srgb: true,
+        ..linear
+    };
+    let mut shifts = Vec::new();
+    for seed in 700..704 {
+        let a = photo_case(seed, linear)
+            .eval
+            .expect("a board in linear light");
+        let b = photo_case(seed, srgb)
+            .eval
+            .expect("a board through the curve");
+        assert_eq!(a.found.len(), b.found.len(), "seed {seed}");
+        for (ij, e) in &b.errors {
+            let (_, e0) = a
+                .errors
+                .iter()
+                .find(|(k, _)| k == ij)
+                .expect("the same corner");
+            shifts.push(e - e0);
+        }
+    }
+    let n = shifts.len() as f64;
+    let mean_shift = shifts.iter().map(|d| d.norm()).sum::<f64>() / n;
+    let bias = shifts.iter().sum::<Vector2<f64>>() / n;
+    eprintln!(
+        "{} corners: mean shift {mean_shift:.4} px, mean vector {:.4} px",
+        shifts.len(),
+        bias.norm()
+    );
+    assert!(mean_shift < 0.05, "mean shift {mean_shift:.4} px");
+    assert!(bias.norm() < 0.05, "bias {:.4} px", bias.norm());
+}
+
 /// Two hands holding the board by its edges (the thumb sometimes over an outer corner's
 /// squares), then everything at once: glare, hands and JPEG 75.
 #[test]
@@ -1292,6 +1353,7 @@ fn hands_and_all_photo_effects_give_no_mislocated_corner() {
         glare: true,
         jpeg_quality: Some(75),
         hands: 2,
+        ..CLEAN
     };
     let (_, rms, max) = photo_summary(706..709, all, "all");
     assert!(max <= 0.3, "max {max:.3} px");

@@ -388,12 +388,21 @@ struct ShotFiles {
     image: PathBuf,
 }
 
+/// Where `calibrate checkerboard` takes its shots from.
+pub enum ShotInput {
+    /// `--cloud` and `--image`, one of each per shot.
+    Files {
+        clouds: Vec<String>,
+        images: Vec<PathBuf>,
+    },
+    /// `--log LOG --at T1,T2,...`.
+    Log { log: PathBuf, at: Vec<f64> },
+}
+
 /// `lidarcam calibrate checkerboard`.
-#[allow(clippy::too_many_arguments)]
 pub fn run_calibrate_checkerboard(
     rig_path: PathBuf,
-    clouds: Vec<String>,
-    images: Vec<PathBuf>,
+    input: ShotInput,
     window: Option<f64>,
     lidar_corners: Option<LidarCorners>,
     out: Option<PathBuf>,
@@ -401,6 +410,10 @@ pub fn run_calibrate_checkerboard(
 ) -> Result<()> {
     let start = Instant::now();
     let rig = Rig::load(&rig_path)?;
+    let (clouds, images, log) = match input {
+        ShotInput::Files { clouds, images } => (clouds, images, None),
+        ShotInput::Log { log, at } => (Vec::new(), Vec::new(), Some((log, at))),
+    };
     if clouds.len() != images.len() {
         return Err(anyhow!(
             "{} --cloud and {} --image given: one of each per shot (merge a shot's frames with commas: --cloud a.pcd,b.pcd)",
@@ -408,8 +421,10 @@ pub fn run_calibrate_checkerboard(
             images.len()
         ));
     }
-    if clouds.is_empty() {
-        return Err(anyhow!("no shots: give --cloud PCD and --image IMG"));
+    if clouds.is_empty() && log.is_none() {
+        return Err(anyhow!(
+            "no shots: give --cloud PCD and --image IMG, or --log LOG --at T1,T2,..."
+        ));
     }
     let lidar = rig.lidar3d.as_ref().ok_or_else(|| {
         anyhow!(
@@ -441,13 +456,22 @@ pub fn run_calibrate_checkerboard(
             image: i.clone(),
         })
         .collect();
+    // The first input's folder: the default output's and the truth's place.
+    let first_input: &std::path::Path = match &log {
+        Some((log, _)) => log,
+        None => &shots[0].clouds[0],
+    };
+    let input_dir = first_input
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."))
+        .to_path_buf();
     // Before any work: no output (the rig, the coloured clouds beside it) may be an input.
-    let out = out.unwrap_or_else(|| {
-        shots[0].clouds[0]
-            .parent()
-            .unwrap_or(std::path::Path::new("."))
-            .join("calibrated-rig.toml")
-    });
+    let out = out.unwrap_or_else(|| input_dir.join("calibrated-rig.toml"));
+    let shot_count = match &log {
+        Some((_, at)) => at.len(),
+        None => shots.len(),
+    };
     {
         use lidarcam::output_file::{Output, refuse_overlap};
         let mut inputs: Vec<&std::path::Path> = vec![&rig_path];
@@ -455,13 +479,16 @@ pub fn run_calibrate_checkerboard(
             inputs.extend(s.clouds.iter().map(PathBuf::as_path));
             inputs.push(&s.image);
         }
+        if let Some((log, _)) = &log {
+            inputs.push(log);
+        }
         let out_dir = out.parent().unwrap_or(std::path::Path::new("."));
         let mut files = vec![
             out.clone(),
             out_dir.join("coloured-cloud.ply"),
             out_dir.join(format!("{}_camchain.yaml", cam_spec.name)),
         ];
-        files.extend((0..shots.len()).map(|k| out_dir.join(format!("coloured-cloud-{k}.ply"))));
+        files.extend((0..shot_count).map(|k| out_dir.join(format!("coloured-cloud-{k}.ply"))));
         let outputs: Vec<Output<'_>> = files.iter().map(|f| Output::File(f)).collect();
         refuse_overlap(&inputs, &outputs)?;
     }
@@ -475,56 +502,60 @@ pub fn run_calibrate_checkerboard(
     let mut analysed_shots: Vec<usize> = Vec::new();
     let mut unreadable: Vec<lidarcam::calib::checkerboard::DroppedShot> = Vec::new();
     let mut loaded = Vec::new();
-    for (k, shot) in shots.iter().enumerate() {
-        let mut cloud = PointCloud::default();
-        for path in &shot.clouds {
-            let frame = read_cloud(path)?;
-            append(&mut cloud, frame, path)?;
-        }
-        let names = || {
-            shot.clouds
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(",")
-        };
-        // The LiDAR's corners are found in an intensity image: a cloud without intensities
-        // has nothing to find them in (said here, not as an "unusable image" later).
-        if cloud.intensity.is_none() && options.lidar_corners != LidarCorners::Panel {
-            return Err(anyhow!(
-                "shot {k} ({}): the cloud has no intensity field; the LiDAR's corners are found in its intensity image",
-                names()
-            ));
-        }
-        if let Some(w) = window {
-            // Counted from the first point's time, whatever the clock's base (Unix-epoch
-            // stamps, or seconds since the sensor started).
-            let first = cloud
-                .time
-                .as_ref()
-                .and_then(|t| t.iter().copied().filter(|t| t.is_finite()).reduce(f64::min));
-            let points = cloud.points.len();
-            cloud = cloud.time_window(first.unwrap_or(0.0), w);
-            if cloud.points.is_empty() {
-                return Err(anyhow!(
-                    "shot {k} ({}): time window empty: --window {w} s from the first point's time ({}) keeps none of its {points} points",
-                    names(),
-                    first.map_or("none: every point's time is NaN".into(), |t| format!(
-                        "{t} s"
-                    ))
-                ));
+    let from_log = match &log {
+        Some((path, at)) => Some(
+            lidarcam::calib::checkerboard_log::shots_from_log(path, &rig, at, window)
+                .map_err(|e| anyhow!("{e}"))?,
+        ),
+        None => None,
+    };
+    let log_shots = from_log.as_ref().map_or(&[][..], |l| &l.shots[..]);
+    // `k` indexes the log's shots or the files' shots, whichever there are.
+    #[allow(clippy::needless_range_loop)]
+    for k in 0..shot_count {
+        let (cloud, rgb, gray, source) = if let Some(s) = log_shots.get(k) {
+            let (log_path, _) = log.as_ref().expect("log shots come from a log");
+            let source = format!("log {}, --at {}", log_path.display(), s.at_s);
+            match &s.data {
+                Ok((cloud, rgb)) => {
+                    let gray = gray_f32(&image::DynamicImage::ImageRgb8(rgb.clone()));
+                    (cloud.clone(), rgb.clone(), gray, source)
+                }
+                Err(e) if shot_count > 1 => {
+                    unreadable.push(lidarcam::calib::checkerboard::DroppedShot {
+                        shot: k,
+                        reason: format!("{e} ({source})"),
+                    });
+                    continue;
+                }
+                Err(e) => return Err(anyhow!("shot {k}: {e} ({source})")),
             }
-        }
-        let (rgb, gray) = load_gray(&shot.image)?;
+        } else {
+            let shot = &shots[k];
+            let needs_intensity = options.lidar_corners != LidarCorners::Panel;
+            let (cloud, rgb, gray) = load_shot_files(k, shot, window, needs_intensity)?;
+            let source = format!(
+                "cloud {}, image {}",
+                shot.clouds[0].display(),
+                shot.image.display()
+            );
+            (cloud, rgb, gray, source)
+        };
         if (rgb.width(), rgb.height()) != (cam.width, cam.height) {
             return Err(anyhow!(
-                "{} is {}x{} but camera `{}` is {}x{}",
-                shot.image.display(),
+                "shot {k} ({source}): the image is {}x{} but camera `{}` is {}x{}",
                 rgb.width(),
                 rgb.height(),
                 cam_spec.name,
                 cam.width,
                 cam.height
+            ));
+        }
+        // The LiDAR's corners are found in an intensity image: a cloud without intensities
+        // has nothing to find them in (said here, not as an "unusable image" later).
+        if cloud.intensity.is_none() && options.lidar_corners != LidarCorners::Panel {
+            return Err(anyhow!(
+                "shot {k} ({source}): the cloud has no intensity field; the LiDAR's corners are found in its intensity image"
             ));
         }
         match analyse_shot(k, &cam, &board, &gray, &cloud, nominal.as_ref(), &options) {
@@ -533,22 +564,14 @@ pub fn run_calibrate_checkerboard(
                 analysed_shots.push(k);
                 loaded.push((cloud, rgb));
             }
-            Err(e) if shots.len() > 1 => {
+            Err(e) if shot_count > 1 => {
                 unreadable.push(lidarcam::calib::checkerboard::DroppedShot {
                     shot: k,
-                    reason: format!(
-                        "{e} (cloud {}, image {})",
-                        shot.clouds[0].display(),
-                        shot.image.display()
-                    ),
+                    reason: format!("{e} ({source})"),
                 })
             }
             Err(e) => {
-                return Err(anyhow!(
-                    "{e} (cloud {}, image {})",
-                    shot.clouds[0].display(),
-                    shot.image.display()
-                ));
+                return Err(anyhow!("{e} ({source})"));
             }
         }
     }
@@ -620,9 +643,7 @@ pub fn run_calibrate_checkerboard(
     }
 
     // Truth, when the first shot comes from the simulator.
-    let truth = shots[0].clouds[0]
-        .parent()
-        .map(|d| d.join("truth.toml"))
+    let truth = Some(input_dir.join("truth.toml"))
         .filter(|p| p.exists())
         .map(|p| CheckerboardTruth::load(&p))
         .transpose()
@@ -647,7 +668,7 @@ pub fn run_calibrate_checkerboard(
             .zip(&analysed_shots)
             .map(|((a, (mean, rms)), k)| {
                 let used = calib.shots_used.contains(k);
-                serde_json::json!({
+                let mut shot = serde_json::json!({
                     "shot": k,
                     "used": used,
                     "panel": a.panel.map(|p| serde_json::json!({
@@ -670,7 +691,14 @@ pub fn run_calibrate_checkerboard(
                     "lidar_corner_method": a.lidar_method,
                     "camera_placement": a.camera_cue,
                     "lidar_placement": a.lidar_cue,
-                })
+                });
+                if let Some(s) = log_shots.get(*k) {
+                    shot["at"] = s.at_s.into();
+                    shot["time_s"] = s.time_s.into();
+                    shot["cloud_stamps"] = s.cloud_stamps_s.clone().into();
+                    shot["image_stamp"] = s.image_stamp_s.into();
+                }
+                shot
             })
             .collect();
         let record = PoseRecord::from(&pose);
@@ -693,6 +721,16 @@ pub fn run_calibrate_checkerboard(
             "camchain": camchain,
             "camchain_skipped": camchain_skipped,
         });
+        if let (Some(l), Some((path, _))) = (&from_log, &log) {
+            v["log"] = serde_json::json!({
+                "path": path,
+                "format": l.format,
+                "cloud_topic": l.cloud_topic,
+                "image_topics": l.image_topics,
+                "start": l.start_s,
+                "warnings": l.warnings,
+            });
+        }
         if let Some((rot, trans, heldout)) = truth_errors {
             v["rotation_error_deg"] = rot.into();
             v["translation_error_cm"] = trans.into();
@@ -727,6 +765,11 @@ pub fn run_calibrate_checkerboard(
         }
         for d in &dropped {
             println!("shot {} left out: {}", d.shot, d.reason);
+        }
+        if let Some(l) = &from_log {
+            for w in &l.warnings {
+                println!("warning: {w}");
+            }
         }
         let r = PoseRecord::from(&pose);
         println!(
@@ -773,6 +816,57 @@ pub fn run_calibrate_checkerboard(
         );
     }
     Ok(())
+}
+
+/// One shot from its files: the clouds merged and cut to `window`, the image in colour and
+/// grey. Any failure is the user's to fix, so it stops the command.
+fn load_shot_files(
+    k: usize,
+    shot: &ShotFiles,
+    window: Option<f64>,
+    needs_intensity: bool,
+) -> Result<(PointCloud, image::RgbImage, GrayF32)> {
+    let mut cloud = PointCloud::default();
+    for path in &shot.clouds {
+        let frame = read_cloud(path)?;
+        append(&mut cloud, frame, path)?;
+    }
+    let names = || {
+        shot.clouds
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(",")
+    };
+    // The LiDAR's corners are found in an intensity image: a cloud without intensities
+    // has nothing to find them in (said here, not as an "unusable image" later).
+    if needs_intensity && cloud.intensity.is_none() {
+        return Err(anyhow!(
+            "shot {k} ({}): the cloud has no intensity field; the LiDAR's corners are found in its intensity image",
+            names()
+        ));
+    }
+    if let Some(w) = window {
+        // Counted from the first point's time, whatever the clock's base (Unix-epoch
+        // stamps, or seconds since the sensor started).
+        let first = cloud
+            .time
+            .as_ref()
+            .and_then(|t| t.iter().copied().filter(|t| t.is_finite()).reduce(f64::min));
+        let points = cloud.points.len();
+        cloud = cloud.time_window(first.unwrap_or(0.0), w);
+        if cloud.points.is_empty() {
+            return Err(anyhow!(
+                "shot {k} ({}): time window empty: --window {w} s from the first point's time ({}) keeps none of its {points} points",
+                names(),
+                first.map_or("none: every point's time is NaN".into(), |t| format!(
+                    "{t} s"
+                ))
+            ));
+        }
+    }
+    let (rgb, gray) = load_gray(&shot.image)?;
+    Ok((cloud, rgb, gray))
 }
 
 /// Appends a frame to a shot's cloud, with the file named in the error.

@@ -157,6 +157,15 @@ pub fn lens_model(s: &str) -> Result<lidarcam::camera::LensModel, String> {
     })
 }
 
+/// A simulated camera's profile by name: `linear` or `realistic`.
+pub fn camera_profile(s: &str) -> Result<lidarcam::sim::camera::CameraProfile, String> {
+    use lidarcam::sim::camera::CameraProfile;
+    [CameraProfile::Linear, CameraProfile::Realistic]
+        .into_iter()
+        .find(|p| p.name() == s)
+        .ok_or_else(|| format!("`{s}` is not a camera profile: linear or realistic"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

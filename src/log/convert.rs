@@ -4,9 +4,10 @@
 use crate::geometry::Pose3;
 use crate::lidar2d::LaserScan;
 use crate::log::msgs::{
-    CompressedImageMsg, Header, LaserScanMsg, OdometryMsg, PoseMsg, TfMessage, Time, TransformMsg,
-    TransformStampedMsg,
+    CompressedImageMsg, Header, LaserScanMsg, OdometryMsg, PointCloud2Msg, PointFieldMsg, PoseMsg,
+    TfMessage, Time, TransformMsg, TransformStampedMsg,
 };
+use crate::pointcloud::{CloudError, PackedField, PointCloud, from_packed};
 use crate::rig::Rig;
 
 /// The base frame every sensor hangs from.
@@ -65,6 +66,137 @@ pub fn msg_to_scan(msg: &LaserScanMsg) -> LaserScan {
         ranges: msg.ranges.clone(),
         intensities: msg.intensities.clone(),
     }
+}
+
+/// A cloud as velodyne_pointcloud publishes it: `x y z intensity` float32 at 0-12, `ring`
+/// uint16 at 16, `time` float32 at 18 (seconds after `stamp_s`), little-endian, 22-byte
+/// records; `intensity`, `ring` and `time` only where the cloud has them (zeros otherwise).
+pub fn cloud_msg(cloud: &PointCloud, stamp_s: f64, frame_id: &str) -> PointCloud2Msg {
+    const STEP: u32 = 22;
+    let field = |name: &str, offset: u32, datatype: u8| PointFieldMsg {
+        name: name.into(),
+        offset,
+        datatype,
+        count: 1,
+    };
+    let mut fields = vec![
+        field("x", 0, PointFieldMsg::FLOAT32),
+        field("y", 4, PointFieldMsg::FLOAT32),
+        field("z", 8, PointFieldMsg::FLOAT32),
+    ];
+    if cloud.intensity.is_some() {
+        fields.push(field("intensity", 12, PointFieldMsg::FLOAT32));
+    }
+    if cloud.ring.is_some() {
+        fields.push(field("ring", 16, PointFieldMsg::UINT16));
+    }
+    if cloud.time.is_some() {
+        fields.push(field("time", 18, PointFieldMsg::FLOAT32));
+    }
+    let n = cloud.points.len();
+    let mut data = Vec::with_capacity(n * STEP as usize);
+    for (i, p) in cloud.points.iter().enumerate() {
+        for v in [p.x, p.y, p.z] {
+            data.extend_from_slice(&(v as f32).to_le_bytes());
+        }
+        let intensity = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
+        data.extend_from_slice(&intensity.to_le_bytes());
+        let ring = cloud.ring.as_ref().map_or(0, |v| v[i]);
+        data.extend_from_slice(&ring.to_le_bytes());
+        let time = cloud.time.as_ref().map_or(0.0, |v| v[i] - stamp_s) as f32;
+        data.extend_from_slice(&time.to_le_bytes());
+    }
+    let width = u32::try_from(n).expect("at most u32::MAX points");
+    PointCloud2Msg {
+        header: Header {
+            stamp: Time::from_secs_f64(stamp_s),
+            frame_id: frame_id.to_string(),
+        },
+        height: 1,
+        width,
+        fields,
+        is_bigendian: false,
+        point_step: STEP,
+        row_step: STEP * width,
+        data,
+        is_dense: cloud
+            .points
+            .iter()
+            .all(|p| p.coords.iter().all(|v| v.is_finite())),
+    }
+}
+
+/// A `PointCloud2`'s points, with the fields and time rules of [`from_packed`] (the PCD
+/// reader's), rows of an organised cloud one after another and their padding skipped.
+/// Per-point times are as the driver stamps them (velodyne and ouster: relative to the
+/// header's stamp). `name` names the message in errors (its topic and stamp).
+pub fn cloud_from_msg(msg: &PointCloud2Msg, name: &str) -> Result<PointCloud, CloudError> {
+    let fields: Vec<PackedField<'_>> = msg
+        .fields
+        .iter()
+        .map(|f| PackedField {
+            name: &f.name,
+            offset: f.offset,
+            datatype: f.datatype,
+            count: f.count,
+        })
+        .collect();
+    let step = msg.point_step as usize;
+    let (width, height) = (msg.width as usize, msg.height as usize);
+    let points = width as u64 * height as u64;
+    if points > crate::pointcloud::pcd::MAX_CLOUD_POINTS {
+        return Err(CloudError::HeaderTooLarge {
+            file: name.to_string(),
+            what: "points",
+            claimed: points,
+            limit: crate::pointcloud::pcd::MAX_CLOUD_POINTS,
+        });
+    }
+    let row_bytes = width * step;
+    let row_step = msg.row_step as usize;
+    if height <= 1 || row_step == row_bytes {
+        return from_packed(
+            name,
+            &fields,
+            &msg.data,
+            step,
+            points as usize,
+            msg.is_bigendian,
+        );
+    }
+    if row_step < row_bytes {
+        return Err(CloudError::Header {
+            file: name.to_string(),
+            line: 0,
+            expected: format!(
+                "row_step of at least width × point_step = {width} × {step} = {row_bytes}"
+            ),
+            found: row_step.to_string(),
+        });
+    }
+    // Padded rows: copied together first (a padded organised cloud is rare).
+    let needed = row_step * (height - 1) + row_bytes;
+    if msg.data.len() < needed {
+        return Err(CloudError::Truncated {
+            file: name.to_string(),
+            offset: 0,
+            what: format!("{height} rows of {row_step} bytes"),
+            expected_bytes: needed as u64,
+            available_bytes: msg.data.len() as u64,
+        });
+    }
+    let mut rows = Vec::with_capacity(row_bytes * height);
+    for r in 0..height {
+        rows.extend_from_slice(&msg.data[r * row_step..r * row_step + row_bytes]);
+    }
+    from_packed(
+        name,
+        &fields,
+        &rows,
+        step,
+        points as usize,
+        msg.is_bigendian,
+    )
 }
 
 pub fn transform_of(pose: &Pose3) -> TransformMsg {

@@ -1,8 +1,10 @@
-//! Camera rendering: stratified supersampling (a box filter over each pixel, so that the grey
-//! level of an edge pixel is its true area coverage), lens distortion, exposure gain, noise.
+//! Camera rendering: stratified supersampling (a box filter over each pixel, so that the
+//! light of an edge pixel is its true area coverage), lens distortion, exposure gain, noise.
 //!
-//! Grey levels are linear in radiance (no gamma), so mixed pixels are linear mixes of the two
-//! sides of an edge, as a detector that measures coverage expects.
+//! Two profiles ([`CameraProfile`]): `linear`, grey levels linear in radiance with noise
+//! added to them, so mixed pixels are linear mixes of an edge's two sides; and `realistic`,
+//! what a real camera does after the lens: auto exposure (the frame's mean luminance brought
+//! to middle grey), vignetting, the sRGB tone curve, and sensor noise after the curve.
 
 use image::{Rgb, RgbImage};
 use nalgebra::{Point2, Vector3};
@@ -23,6 +25,8 @@ pub struct RenderOptions {
     pub noise_sigma: f64,
     /// Exposure gain applied to radiance. Default 1.
     pub gain: f64,
+    /// What the camera does to light after the lens. Default linear.
+    pub profile: CameraProfile,
     /// Supersample only pixels whose four corners do not see the same uniform patch (same
     /// polygon, same texel); the others take that patch's radiance, which is exact for flat
     /// faces under a distant light. Much faster on large images; features smaller than a pixel
@@ -36,10 +40,47 @@ impl Default for RenderOptions {
             samples_per_side: 4,
             noise_sigma: 2.0,
             gain: 1.0,
+            profile: CameraProfile::Linear,
             adaptive: false,
         }
     }
 }
+
+/// What a simulated camera does to light after the lens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CameraProfile {
+    /// Values linear in light, noise added to them (the simulator's first camera).
+    #[default]
+    Linear,
+    /// A real camera: auto exposure, vignetting, the sRGB curve, noise after the curve.
+    Realistic,
+}
+
+impl CameraProfile {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraProfile::Linear => "linear",
+            CameraProfile::Realistic => "realistic",
+        }
+    }
+
+    /// The tone curve of the profile's pixel values.
+    pub fn tone_curve(self) -> crate::camera::ToneCurve {
+        match self {
+            CameraProfile::Linear => crate::camera::ToneCurve::Linear,
+            CameraProfile::Realistic => crate::camera::ToneCurve::Srgb,
+        }
+    }
+}
+
+/// The realistic profile's auto exposure: the frame's mean linear luminance is brought to
+/// middle grey (18 %), the gain kept within what a camera's exposure range gives.
+const AUTO_EXPOSURE_TARGET: f64 = 0.18;
+const AUTO_EXPOSURE_GAIN: (f64, f64) = (0.25, 4.0);
+/// The realistic profile's vignetting: light falls off with the square of the distance from
+/// the image centre, to this fraction less at the corners (a low-cost wide lens's 25-35 %).
+const VIGNETTING_AT_CORNER: f64 = 0.3;
 
 /// Viewing rays at every pixel corner, so that samples inside a pixel interpolate them: the
 /// distortion is smooth, and one inversion per corner instead of per sample makes rendering
@@ -141,7 +182,9 @@ pub fn render(
     };
     // Per-row seeds drawn from the injected RNG keep the result deterministic in parallel.
     let row_seeds: Vec<u64> = (0..h).map(|_| rng.random()).collect();
-    let rows: Vec<Vec<[u8; 3]>> = (0..h)
+    let realistic = options.profile == CameraProfile::Realistic;
+    // Realistic: pass 1 gives linear light (0-1 at unit gain), no noise.
+    let light: Vec<Vec<[f64; 3]>> = (0..h)
         .into_par_iter()
         .map(|v| {
             use rand::SeedableRng;
@@ -167,6 +210,9 @@ pub fn render(
                             }
                         }
                     }
+                    if realistic {
+                        return acc.map(|c| c * options.gain / (n * n) as f64);
+                    }
                     let scale = options.gain * 255.0 / (n * n) as f64;
                     acc.map(|c| {
                         let value = c * scale
@@ -175,12 +221,20 @@ pub fn render(
                             } else {
                                 0.0
                             };
-                        value.round().clamp(0.0, 255.0) as u8
+                        value.round().clamp(0.0, 255.0)
                     })
                 })
                 .collect()
         })
         .collect();
+    let rows: Vec<Vec<[u8; 3]>> = if realistic {
+        realistic_pixels(&light, options.noise_sigma, rng)
+    } else {
+        light
+            .iter()
+            .map(|row| row.iter().map(|p| p.map(|c| c as u8)).collect())
+            .collect()
+    };
     let mut img = RgbImage::new(cam.width, cam.height);
     for (v, row) in rows.iter().enumerate() {
         for (u, px) in row.iter().enumerate() {
@@ -188,4 +242,65 @@ pub fn render(
         }
     }
     img
+}
+
+/// The realistic profile after the lens: auto exposure, vignetting, the sRGB curve, then
+/// noise of `noise_sigma` grey levels on the encoded values (where a sensor's read noise and
+/// the camera's processing leave it).
+fn realistic_pixels(
+    light: &[Vec<[f64; 3]>],
+    noise_sigma: f64,
+    rng: &mut impl Rng,
+) -> Vec<Vec<[u8; 3]>> {
+    let h = light.len();
+    let w = light.first().map_or(0, Vec::len);
+    let (cu, cv) = (0.5 * (w as f64 - 1.0), 0.5 * (h as f64 - 1.0));
+    let corner2 = (cu * cu + cv * cv).max(1.0);
+    let vignette = |u: usize, v: usize| {
+        let (du, dv) = (u as f64 - cu, v as f64 - cv);
+        1.0 - VIGNETTING_AT_CORNER * (du * du + dv * dv) / corner2
+    };
+    let luminance = |p: &[f64; 3]| 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2];
+    let mean = light
+        .par_iter()
+        .enumerate()
+        .map(|(v, row)| {
+            row.iter()
+                .enumerate()
+                .map(|(u, p)| luminance(p) * vignette(u, v))
+                .sum::<f64>()
+        })
+        .sum::<f64>()
+        / (w * h).max(1) as f64;
+    let exposure = if mean > 0.0 {
+        (AUTO_EXPOSURE_TARGET / mean).clamp(AUTO_EXPOSURE_GAIN.0, AUTO_EXPOSURE_GAIN.1)
+    } else {
+        AUTO_EXPOSURE_GAIN.1
+    };
+    let curve = crate::camera::ToneCurve::Srgb;
+    let row_seeds: Vec<u64> = (0..h).map(|_| rng.random()).collect();
+    light
+        .par_iter()
+        .enumerate()
+        .map(|(v, row)| {
+            use rand::SeedableRng;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(row_seeds[v]);
+            let noise = Normal::new(0.0, noise_sigma.max(1e-12)).expect("finite sigma");
+            row.iter()
+                .enumerate()
+                .map(|(u, p)| {
+                    let gain = exposure * vignette(u, v);
+                    p.map(|c| {
+                        let encoded = 255.0 * curve.encode(c * gain)
+                            + if noise_sigma > 0.0 {
+                                noise.sample(&mut rng)
+                            } else {
+                                0.0
+                            };
+                        encoded.round().clamp(0.0, 255.0) as u8
+                    })
+                })
+                .collect()
+        })
+        .collect()
 }

@@ -26,7 +26,7 @@ use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar3d::{Lidar3dModel, SphericalProjection};
 use crate::pointcloud::PointCloud;
 use crate::rig::{CameraSpec, CheckerboardSpec, Lidar3dSpec, Rig};
-use crate::sim::camera::{RenderOptions, render};
+use crate::sim::camera::{CameraProfile, RenderOptions, render};
 use crate::sim::lidar3d::{simulate_cloud, small_rotation};
 use crate::sim::{Material, Scene};
 
@@ -565,6 +565,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             samples_per_side: config.samples_per_side,
             noise_sigma: config.image_noise_sigma,
             gain: 1.0,
+            profile: CameraProfile::Linear,
             adaptive: true,
         },
         &mut rng,
@@ -639,6 +640,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             height: cam.height,
             intrinsics: Some(cam.intrinsics),
             intrinsics_file: None,
+            tone_curve: None,
             base_from_camera: PoseRecord::from(&camera_nominal),
             source: None,
             fps: None,
@@ -821,6 +823,7 @@ pub fn simulate_intrinsics_views_with(
             samples_per_side: 4,
             noise_sigma: 2.0,
             gain: rng.random_range(0.85..1.1),
+            profile: CameraProfile::Linear,
             adaptive: true,
         };
         let mut img = render(&scene, &cam, &base_from_camera, &options, &mut rng);

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use crate::camera::{Intrinsics, PinholeCamera};
 use crate::geometry::Pose3;
-use crate::sim::camera::{RenderOptions, render};
+use crate::sim::camera::{CameraProfile, RenderOptions, render};
 use crate::sim::{Material, Scene};
 
 /// Side of the square images, as the paper trains.
@@ -275,6 +275,7 @@ pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
         samples_per_side: 2,
         noise_sigma: rng.random_range(1.0..4.0),
         gain,
+        profile: CameraProfile::Linear,
         adaptive: false,
     };
     let image = render(&scene, &cam, &world_from_camera, &options, &mut rng);

@@ -14,7 +14,7 @@ use crate::geometry::{Pose3, PoseRecord};
 use crate::lidar2d::LidarModel;
 use crate::rig::Rig;
 use crate::session::{BoardPoseTruth, LidarTruth, PoseData, VBoardTruth};
-use crate::sim::camera::{RenderOptions, render};
+use crate::sim::camera::{CameraProfile, RenderOptions, render};
 use crate::sim::lidar::simulate_scan;
 use crate::sim::scene::Scene;
 use crate::vboard::{VBoard, Wing};
@@ -68,6 +68,9 @@ pub struct VBoardSessionConfig {
     pub perturb_mounting: bool,
     /// Closest and farthest board distance from the camera, metres. Default 1.3-2.7.
     pub range_m: (f64, f64),
+    /// What the camera does to light (the session's images; a log's frames stay linear).
+    /// Default linear.
+    pub camera_profile: CameraProfile,
 }
 
 impl VBoardSessionConfig {
@@ -81,6 +84,7 @@ impl VBoardSessionConfig {
             image_noise_sigma: 2.0,
             perturb_mounting: true,
             range_m: (1.3, 2.7),
+            camera_profile: CameraProfile::Linear,
         }
     }
 }
@@ -291,6 +295,7 @@ pub fn simulate_vboard_session(
     let (plan, mut rng) = plan_vboard_session(rig, config)?;
     let render_options = RenderOptions {
         noise_sigma: config.image_noise_sigma,
+        profile: config.camera_profile,
         ..RenderOptions::default()
     };
     let mut poses = Vec::with_capacity(plan.board_poses.len());

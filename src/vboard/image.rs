@@ -1,8 +1,11 @@
 //! Finding the V-board's wings in a camera image, to sub-pixel accuracy.
 //!
-//! 1. Colour segmentation: a pixel belongs to a wing when its chromaticity (rgb / (r+g+b),
-//!    which shading leaves nearly unchanged) is near the wing's colour; the largest connected
-//!    region per wing is kept.
+//! 1. Colour segmentation, in linear light (the camera's tone curve undone): a pixel belongs
+//!    to a wing when its chromaticity (rgb / (r+g+b), which shading leaves nearly unchanged) is
+//!    near the wing's colour; the largest connected region per wing is kept. The wing's colour
+//!    as this camera sees it (its white balance, its light, a tone curve not quite the one
+//!    assumed) is learned from the image: a loose pass near the printed colour finds the wing,
+//!    the median chromaticity of its pixels is the colour the tight pass looks for.
 //! 2. A coarse quadrilateral: the region's convex hull, reduced to the four vertices whose
 //!    removal would lose the most area. Corners are labelled by which edge the two wings share
 //!    (the fold) and by image height.
@@ -19,7 +22,7 @@ use imageproc::point::Point;
 use imageproc::region_labelling::{Connectivity, connected_components};
 use nalgebra::{Matrix3, Point2, Vector2, Vector3};
 
-use crate::camera::PinholeCamera;
+use crate::camera::{PinholeCamera, ToneCurve};
 use crate::geometry::Line2;
 use crate::vboard::{VBoard, Wing};
 
@@ -32,6 +35,9 @@ pub struct ImageDetectorConfig {
     pub min_area_px: usize,
     /// Largest distance between the two wings' fold corners, pixels. Default 4.
     pub max_fold_mismatch_px: f64,
+    /// The camera's tone curve, undone before colours are compared and edges measured.
+    /// Default linear.
+    pub tone_curve: ToneCurve,
 }
 
 impl Default for ImageDetectorConfig {
@@ -40,6 +46,7 @@ impl Default for ImageDetectorConfig {
             max_chroma_distance: 0.09,
             min_area_px: 150,
             max_fold_mismatch_px: 4.0,
+            tone_curve: ToneCurve::Linear,
         }
     }
 }
@@ -100,41 +107,82 @@ pub enum ImageDetectionFailure {
     EdgeFailed { wing: Wing, edge: &'static str },
 }
 
-fn chroma(rgb: [u8; 3]) -> Option<[f64; 3]> {
-    let s = rgb[0] as f64 + rgb[1] as f64 + rgb[2] as f64;
-    (s > 40.0).then(|| [rgb[0] as f64 / s, rgb[1] as f64 / s, rgb[2] as f64 / s])
+/// Each 8-bit value's linear light, 0-255 (see [`ToneCurve::linear_table`]).
+type Linear = [f64; 256];
+
+fn linear(lin: &Linear, rgb: [u8; 3]) -> [f64; 3] {
+    rgb.map(|c| lin[c as usize])
+}
+
+/// Chromaticity of a linear colour; none for one too dark to have a reliable colour.
+fn chroma(rgb: [f64; 3]) -> Option<[f64; 3]> {
+    let s = rgb[0] + rgb[1] + rgb[2];
+    (s > 40.0).then(|| [rgb[0] / s, rgb[1] / s, rgb[2] / s])
+}
+
+/// The printed colour's chromaticity (the print's reflectance, linear).
+fn printed_chroma(rgb: [u8; 3]) -> [f64; 3] {
+    chroma(rgb.map(f64::from)).unwrap_or([1.0 / 3.0; 3])
 }
 
 fn chroma_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
-/// The pixels of the largest region of a wing's colour.
-fn wing_region(
+/// How far a region grows from its pixels of the wing's colour, in multiples of the
+/// tolerance, and at most [`GROW_PX`] pixels out (hysteresis, as Canny's, kept to the rim):
+/// a wing's rim, where JPEG's halved colour resolution and the blur mix the wing with what is
+/// behind it, joins the region it borders, so the coarse outline reaches the true edge rather
+/// than stopping a few pixels inside it; a wall or floor of a nearby hue is not reached.
+const GROW_TOLERANCE: f64 = 2.0;
+const GROW_PX: u8 = 3;
+
+/// The pixels of the largest region whose chromaticity is within `tolerance` of `target` and
+/// nearer it than `other`, grown over neighbours within [`GROW_TOLERANCE`] times as much.
+fn colour_region(
     img: &RgbImage,
-    board: &VBoard,
-    wing: Wing,
-    cfg: &ImageDetectorConfig,
+    lin: &Linear,
+    target: &[f64; 3],
+    other: &[f64; 3],
+    tolerance: f64,
 ) -> Vec<Point<i32>> {
-    let target = chroma(board.wing_rgb(wing)).unwrap_or([1.0 / 3.0; 3]);
-    let other = chroma(board.wing_rgb(match wing {
-        Wing::Left => Wing::Right,
-        Wing::Right => Wing::Left,
-    }))
-    .unwrap_or([1.0 / 3.0; 3]);
+    // 255: within the tolerance; 128: within the growth tolerance only.
     let mask = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-        let p = img.get_pixel(x, y).0;
-        let hit = chroma(p).is_some_and(|c| {
-            let d = chroma_distance(&c, &target);
-            d < cfg.max_chroma_distance && d < chroma_distance(&c, &other)
+        let p = linear(lin, img.get_pixel(x, y).0);
+        let level = chroma(p).map_or(0, |c| {
+            let d = chroma_distance(&c, target);
+            if d >= chroma_distance(&c, other) {
+                0
+            } else if d < tolerance {
+                255
+            } else if d < tolerance * GROW_TOLERANCE {
+                128
+            } else {
+                0
+            }
         });
-        image::Luma([if hit { 255 } else { 0 }])
+        image::Luma([level])
     });
-    let labels = connected_components(&mask, Connectivity::Eight, image::Luma([0u8]));
+    let core = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
+        image::Luma([if mask.get_pixel(x, y).0[0] == 255 {
+            255
+        } else {
+            0
+        }])
+    });
+    let near_core =
+        imageproc::morphology::dilate(&core, imageproc::distance_transform::Norm::LInf, GROW_PX);
+    let grown = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
+        let rim = mask.get_pixel(x, y).0[0] > 0 && near_core.get_pixel(x, y).0[0] > 0;
+        image::Luma([if rim { 255 } else { 0 }])
+    });
+    let labels = connected_components(&grown, Connectivity::Eight, image::Luma([0u8]));
+    // A region's size is its count of pixels of the wing's colour; the grown rim comes with
+    // it but does not make a region of rim alone win.
     let mut counts: Vec<usize> = Vec::new();
-    for l in labels.pixels() {
+    for (l, m) in labels.pixels().zip(mask.pixels()) {
         let l = l.0[0] as usize;
-        if l > 0 {
+        if l > 0 && m.0[0] == 255 {
             if counts.len() <= l {
                 counts.resize(l + 1, 0);
             }
@@ -149,6 +197,57 @@ fn wing_region(
         .filter(|(_, _, l)| l.0[0] as usize == best)
         .map(|(x, y, _)| Point::new(x as i32, y as i32))
         .collect()
+}
+
+/// How far the loose pass reaches from the printed colour, in multiples of the tight pass's
+/// tolerance: far enough for a white balance a few hundred kelvin off or a tone curve not
+/// quite the assumed one (both move a saturated print's chromaticity by 0.1-0.2), not so
+/// far that the two wings' colours meet.
+const LOOSE_TOLERANCE: f64 = 2.5;
+
+/// Each wing's colour as this image shows it: the median chromaticity of the largest region
+/// near the printed colour (the printed colour itself where no such region is big enough).
+fn learned_colours(
+    img: &RgbImage,
+    lin: &Linear,
+    board: &VBoard,
+    cfg: &ImageDetectorConfig,
+) -> [[f64; 3]; 2] {
+    let printed = Wing::BOTH.map(|w| printed_chroma(board.wing_rgb(w)));
+    let mut learned = printed;
+    for (i, colour) in learned.iter_mut().enumerate() {
+        // The tight pass first: the loose one reaches further and can find a wall of a nearby
+        // hue instead, so it is only for a wing the tight pass misses.
+        let mut region = Vec::new();
+        for reach in [1.0, LOOSE_TOLERANCE] {
+            region = colour_region(
+                img,
+                lin,
+                &printed[i],
+                &printed[1 - i],
+                cfg.max_chroma_distance * reach,
+            );
+            if region.len() >= cfg.min_area_px {
+                break;
+            }
+        }
+        if region.len() < cfg.min_area_px {
+            continue;
+        }
+        let mut channels: [Vec<f64>; 3] = Default::default();
+        for p in &region {
+            if let Some(c) = chroma(linear(lin, img.get_pixel(p.x as u32, p.y as u32).0)) {
+                for k in 0..3 {
+                    channels[k].push(c[k]);
+                }
+            }
+        }
+        let m = channels.map(|v| crate::geometry::median(&v));
+        if let [Some(r), Some(g), Some(b)] = m {
+            *colour = [r, g, b];
+        }
+    }
+    learned
 }
 
 fn polygon_area(p: &[Point2<f64>]) -> f64 {
@@ -248,22 +347,34 @@ fn label_corners(quad: &[Point2<f64>; 4], other: &[Point2<f64>; 4]) -> [Point2<f
     [quad[bottom], quad[outer_bottom], quad[outer_top], quad[top]]
 }
 
-/// Bilinear sample of a linear colour score.
-fn score_at(img: &RgbImage, d: &Vector3<f64>, x: i64, y: i64) -> Option<f64> {
+/// An image and the table that reads its values as linear light.
+#[derive(Clone, Copy)]
+struct LinearView<'a> {
+    img: &'a RgbImage,
+    lin: &'a Linear,
+    curve: ToneCurve,
+}
+
+/// A pixel's linear colour score (its linear light projected on `d`).
+fn score_at(img: &RgbImage, lin: &Linear, d: &Vector3<f64>, x: i64, y: i64) -> Option<f64> {
     if x < 0 || y < 0 || x >= img.width() as i64 || y >= img.height() as i64 {
         return None;
     }
-    let p = img.get_pixel(x as u32, y as u32).0;
-    Some(d.x * p[0] as f64 + d.y * p[1] as f64 + d.z * p[2] as f64)
+    let p = linear(lin, img.get_pixel(x as u32, y as u32).0);
+    Some(d.x * p[0] + d.y * p[1] + d.z * p[2])
 }
 
-fn mean_colour(img: &RgbImage, at: impl Iterator<Item = Point2<f64>>) -> Option<Vector3<f64>> {
+fn mean_colour(
+    img: &RgbImage,
+    lin: &Linear,
+    at: impl Iterator<Item = Point2<f64>>,
+) -> Option<Vector3<f64>> {
     let (mut sum, mut n) = (Vector3::zeros(), 0);
     for p in at {
         let (x, y) = (p.x.round() as i64, p.y.round() as i64);
         if x >= 0 && y >= 0 && x < img.width() as i64 && y < img.height() as i64 {
-            let c = img.get_pixel(x as u32, y as u32).0;
-            sum += Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
+            let c = linear(lin, img.get_pixel(x as u32, y as u32).0);
+            sum += Vector3::new(c[0], c[1], c[2]);
             n += 1;
         }
     }
@@ -275,7 +386,7 @@ fn mean_colour(img: &RgbImage, at: impl Iterator<Item = Point2<f64>>) -> Option<
 /// found by a previous pass). Samples closer than `margins` (pixels, at a and at b) to the
 /// corners are skipped.
 fn edge_samples(
-    img: &RgbImage,
+    view: LinearView<'_>,
     a: &Point2<f64>,
     b: &Point2<f64>,
     inside: &Point2<f64>,
@@ -283,6 +394,7 @@ fn edge_samples(
     margins: (f64, f64),
     predict: &dyn Fn(&Point2<f64>) -> Point2<f64>,
 ) -> Vec<Point2<f64>> {
+    let LinearView { img, lin, curve } = view;
     let dir = b - a;
     let len = dir.norm();
     let unit = dir / len.max(1e-9);
@@ -296,15 +408,24 @@ fn edge_samples(
     let along = |t: f64, off: f64| a + unit * t + inward * off;
     let ts: Vec<f64> = (1..10).map(|i| len * i as f64 / 10.0).collect();
     let (Some(cin), Some(cout)) = (
-        mean_colour(img, ts.iter().map(|&t| along(t, 3.0))),
-        mean_colour(img, ts.iter().map(|&t| along(t, -3.0))),
+        mean_colour(img, lin, ts.iter().map(|&t| along(t, 3.0))),
+        mean_colour(img, lin, ts.iter().map(|&t| along(t, -3.0))),
     ) else {
         return Vec::new();
     };
     let contrast = cin - cout;
-    if contrast.norm() < 20.0 {
+    // Enough contrast for sub-pixel samples, judged on the camera's own values (where its
+    // noise is about the same at every level): linear light squeezes a dark edge's
+    // difference, though its pixels are as clear as a bright one's.
+    let encoded = |c: &Vector3<f64>| c.map(|x| 255.0 * curve.encode(x / 255.0));
+    if (encoded(&cin) - encoded(&cout)).norm() < 20.0 {
+        log::debug!(
+            "edge {a}-{b}: contrast {:.1} too low ({cin:?} / {cout:?})",
+            contrast.norm()
+        );
         return Vec::new();
     }
+    let mut level_fail = 0;
     let d = contrast / contrast.norm();
     let vertical = unit.y.abs() > unit.x.abs();
     let mut out = Vec::new();
@@ -333,9 +454,9 @@ fn edge_samples(
         let i1 = (centre + half_window as f64).round() as i64;
         let sample = |i: i64| {
             if vertical {
-                score_at(img, &d, i, s)
+                score_at(img, lin, &d, i, s)
             } else {
-                score_at(img, &d, s, i)
+                score_at(img, lin, &d, s, i)
             }
         };
         // Which way the inside lies along this row/column.
@@ -356,6 +477,7 @@ fn edge_samples(
         let (lo, hi) = (0.5 * (lo1 + lo2), 0.5 * (hi1 + hi2));
         let (level_in, level_out) = if inside_positive { (hi, lo) } else { (lo, hi) };
         if (level_in - level_out) < 0.5 * contrast.norm() {
+            level_fail += 1;
             continue;
         }
         let mut coverage = 0.0;
@@ -380,6 +502,11 @@ fn edge_samples(
             Point2::new(s as f64, edge)
         });
     }
+    log::debug!(
+        "edge {a}-{b}: {} samples, {level_fail} rows of too little contrast (contrast {:.1})",
+        out.len(),
+        contrast.norm()
+    );
     out
 }
 
@@ -449,7 +576,7 @@ pub fn apply_homography(h: &Matrix3<f64>, p: &Point2<f64>) -> Point2<f64> {
 }
 
 fn detect_wing(
-    img: &RgbImage,
+    view: LinearView<'_>,
     wing: Wing,
     coarse: &[Point2<f64>; 4],
     area_px: usize,
@@ -488,7 +615,7 @@ fn detect_wing(
             margin(&a, &b, &prev, w1 as f64),
             margin(&b, &a, &next, w1 as f64),
         );
-        let first = edge_samples(img, &a, &b, &centroid, w1, m1, &chord);
+        let first = edge_samples(view, &a, &b, &centroid, w1, m1, &chord);
         let ideal: Vec<Point2<f64>> = first.iter().map(to_ideal).collect();
         let fitted = if ideal.len() >= 3 {
             robust_line(&ideal)
@@ -503,7 +630,7 @@ fn detect_wing(
                     margin(&b, &a, &next, w2 as f64),
                 );
                 let second: Vec<Point2<f64>> =
-                    edge_samples(img, &a, &b, &centroid, w2, m2, &predict)
+                    edge_samples(view, &a, &b, &centroid, w2, m2, &predict)
                         .iter()
                         .map(to_ideal)
                         .collect();
@@ -567,10 +694,19 @@ pub fn detect_in_image(
     camera: Option<&PinholeCamera>,
     cfg: &ImageDetectorConfig,
 ) -> Result<ImageBoardDetection, ImageDetectionFailure> {
+    let lin = cfg.tone_curve.linear_table();
+    let colours = learned_colours(img, &lin, board, cfg);
     let mut coarse = Vec::new();
     let mut areas = Vec::new();
     for wing in Wing::BOTH {
-        let region = wing_region(img, board, wing, cfg);
+        let i = wing.index();
+        let region = colour_region(
+            img,
+            &lin,
+            &colours[i],
+            &colours[1 - i],
+            cfg.max_chroma_distance,
+        );
         if region.len() < cfg.min_area_px {
             return Err(ImageDetectionFailure::WingNotFound {
                 wing,
@@ -609,8 +745,13 @@ pub fn detect_in_image(
     if left[1].x > right[1].x || left[2].x > right[2].x {
         return Err(ImageDetectionFailure::WingsSwapped);
     }
-    let l = detect_wing(img, Wing::Left, &left, areas[0], board, camera)?;
-    let r = detect_wing(img, Wing::Right, &right, areas[1], board, camera)?;
+    let view = LinearView {
+        img,
+        lin: &lin,
+        curve: cfg.tone_curve,
+    };
+    let l = detect_wing(view, Wing::Left, &left, areas[0], board, camera)?;
+    let r = detect_wing(view, Wing::Right, &right, areas[1], board, camera)?;
     // In raw pixels, what the image shows: a fisheye's ideal pixels are magnified towards
     // the edge of its field, which would inflate the same mismatch there.
     let mismatch = (l.corners_px[0] - r.corners_px[0])
