@@ -114,15 +114,17 @@ fn linear(lin: &Linear, rgb: [u8; 3]) -> [f64; 3] {
     rgb.map(|c| lin[c as usize])
 }
 
-/// Chromaticity of a linear colour; none for one too dark to have a reliable colour.
-fn chroma(rgb: [f64; 3]) -> Option<[f64; 3]> {
-    let s = rgb[0] + rgb[1] + rgb[2];
-    (s > 40.0).then(|| [rgb[0] / s, rgb[1] / s, rgb[2] / s])
-}
-
-/// The printed colour's chromaticity (the print's reflectance, linear).
-fn printed_chroma(rgb: [u8; 3]) -> [f64; 3] {
-    chroma(rgb.map(f64::from)).unwrap_or([1.0 / 3.0; 3])
+/// A pixel's chromaticity in linear light; none for a pixel too dark to have a reliable
+/// colour, judged on the camera's own values (linear light would cut a dim wing that a
+/// camera's curve shows clearly).
+fn pixel_chroma(lin: &Linear, rgb: [u8; 3]) -> Option<[f64; 3]> {
+    let s = rgb[0] as f64 + rgb[1] as f64 + rgb[2] as f64;
+    if s <= 40.0 {
+        return None;
+    }
+    let c = linear(lin, rgb);
+    let t = c[0] + c[1] + c[2];
+    (t > 0.0).then(|| [c[0] / t, c[1] / t, c[2] / t])
 }
 
 fn chroma_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
@@ -148,8 +150,7 @@ fn colour_region(
 ) -> Vec<Point<i32>> {
     // 255: within the tolerance; 128: within the growth tolerance only.
     let mask = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-        let p = linear(lin, img.get_pixel(x, y).0);
-        let level = chroma(p).map_or(0, |c| {
+        let level = pixel_chroma(lin, img.get_pixel(x, y).0).map_or(0, |c| {
             let d = chroma_distance(&c, target);
             if d >= chroma_distance(&c, other) {
                 0
@@ -207,36 +208,66 @@ const LOOSE_TOLERANCE: f64 = 2.5;
 
 /// Each wing's colour as this image shows it: the median chromaticity of the largest region
 /// near the printed colour (the printed colour itself where no such region is big enough).
+/// `values` reads the camera's values as they are.
 fn learned_colours(
     img: &RgbImage,
-    lin: &Linear,
+    values: &Linear,
     board: &VBoard,
     cfg: &ImageDetectorConfig,
 ) -> [[f64; 3]; 2] {
-    let printed = Wing::BOTH.map(|w| printed_chroma(board.wing_rgb(w)));
-    let mut learned = printed;
+    // The print as this camera's values would show it under white light: through the rig's
+    // tone curve first, then through the other one (a rig that names the wrong curve costs a
+    // tight pass, not the wing).
+    let other_curve = match cfg.tone_curve {
+        ToneCurve::Linear => ToneCurve::Srgb,
+        ToneCurve::Srgb => ToneCurve::Linear,
+    };
+    let printed = |curve: ToneCurve| {
+        Wing::BOTH.map(|w| {
+            let rgb = board
+                .wing_rgb(w)
+                .map(|c| (255.0 * curve.encode(c as f64 / 255.0)).round() as u8);
+            pixel_chroma(values, rgb).unwrap_or([1.0 / 3.0; 3])
+        })
+    };
+    let nominal = printed(cfg.tone_curve);
+    let mut learned = nominal;
     for (i, colour) in learned.iter_mut().enumerate() {
-        // The tight pass first: the loose one reaches further and can find a wall of a nearby
-        // hue instead, so it is only for a wing the tight pass misses.
+        // The tight passes first: the loose one reaches further and can find a wall of a
+        // nearby hue instead, so it is only for a wing the tight passes miss. Of two regions
+        // big enough, one clear of the image border (where a wall or the floor runs out) is
+        // the wing rather than the larger.
+        let (w, h) = (img.width() as i32, img.height() as i32);
+        let at_border = |r: &[Point<i32>]| {
+            r.iter()
+                .any(|p| p.x <= 0 || p.y <= 0 || p.x >= w - 1 || p.y >= h - 1)
+        };
         let mut region = Vec::new();
         for reach in [1.0, LOOSE_TOLERANCE] {
-            region = colour_region(
-                img,
-                lin,
-                &printed[i],
-                &printed[1 - i],
-                cfg.max_chroma_distance * reach,
-            );
-            if region.len() >= cfg.min_area_px {
+            let found: Vec<Vec<Point<i32>>> = [nominal, printed(other_curve)]
+                .iter()
+                .map(|target| {
+                    colour_region(
+                        img,
+                        values,
+                        &target[i],
+                        &target[1 - i],
+                        cfg.max_chroma_distance * reach,
+                    )
+                })
+                .filter(|r| r.len() >= cfg.min_area_px)
+                .collect();
+            if let Some(best) = found.into_iter().max_by_key(|r| (!at_border(r), r.len())) {
+                region = best;
                 break;
             }
         }
-        if region.len() < cfg.min_area_px {
+        if region.is_empty() {
             continue;
         }
         let mut channels: [Vec<f64>; 3] = Default::default();
         for p in &region {
-            if let Some(c) = chroma(linear(lin, img.get_pixel(p.x as u32, p.y as u32).0)) {
+            if let Some(c) = pixel_chroma(values, img.get_pixel(p.x as u32, p.y as u32).0) {
                 for k in 0..3 {
                     channels[k].push(c[k]);
                 }
@@ -695,14 +726,18 @@ pub fn detect_in_image(
     cfg: &ImageDetectorConfig,
 ) -> Result<ImageBoardDetection, ImageDetectionFailure> {
     let lin = cfg.tone_curve.linear_table();
-    let colours = learned_colours(img, &lin, board, cfg);
+    // Colours are compared on the camera's own values: JPEG's colour noise and a dim wing's
+    // quantisation grow when a tone curve is undone, and the colours are learned from the
+    // image anyway. Edges are measured in linear light (below).
+    let values = ToneCurve::Linear.linear_table();
+    let colours = learned_colours(img, &values, board, cfg);
     let mut coarse = Vec::new();
     let mut areas = Vec::new();
     for wing in Wing::BOTH {
         let i = wing.index();
         let region = colour_region(
             img,
-            &lin,
+            &values,
             &colours[i],
             &colours[1 - i],
             cfg.max_chroma_distance,
