@@ -32,6 +32,24 @@ fn shot(model: Lidar3dModel, seed: u64, occluded: bool, at_border: bool) -> Arc<
     s
 }
 
+/// `calibrate checkerboard --rig RIG --json --cloud C... --image I...`, which must succeed.
+fn calibrate_shots(rig: &str, clouds: &[String], images: &[String]) -> serde_json::Value {
+    let mut args = vec![
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        rig,
+        "--json",
+        "--cloud",
+    ];
+    args.extend(clouds.iter().map(String::as_str));
+    args.push("--image");
+    args.extend(images.iter().map(String::as_str));
+    let (ok, out, err) = lidarcam(&args);
+    assert!(ok, "{err}");
+    serde_json::from_str(&out).unwrap()
+}
+
 fn shot_dir(name: &str, s: &CheckerboardShot) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("lidarcam-cb-{}-{name}", std::process::id()));
     write_shot(s, &dir).unwrap();
@@ -646,20 +664,7 @@ fn several_shots_calibrate_jointly_and_frames_merge() {
     };
     let (clouds, images) = (arg("cloud.pcd"), arg("image.png"));
     let rig = dirs[0].join("rig.toml").display().to_string();
-    let mut args = vec![
-        "calibrate",
-        "checkerboard",
-        "--rig",
-        rig.as_str(),
-        "--json",
-        "--cloud",
-    ];
-    args.extend(clouds.iter().map(String::as_str));
-    args.push("--image");
-    args.extend(images.iter().map(String::as_str));
-    let (ok, out, err) = lidarcam(&args);
-    assert!(ok, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let v = calibrate_shots(&rig, &clouds, &images);
     assert_eq!(v["shots"].as_array().unwrap().len(), 3);
     assert!(v["corners_used"].as_u64().unwrap() >= 120);
     let rot = v["rotation_error_deg"].as_f64().unwrap();
@@ -865,20 +870,7 @@ fn calibrate_checkerboard_reports_shots_one_by_one_and_leaves_out_a_bad_one() {
         .collect();
     images[2] = blank.display().to_string();
     let rig = dirs[0].join("rig.toml").display().to_string();
-    let mut args = vec![
-        "calibrate",
-        "checkerboard",
-        "--rig",
-        rig.as_str(),
-        "--json",
-        "--cloud",
-    ];
-    args.extend(clouds.iter().map(String::as_str));
-    args.push("--image");
-    args.extend(images.iter().map(String::as_str));
-    let (ok, out, err) = lidarcam(&args);
-    assert!(ok, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let v = calibrate_shots(&rig, &clouds, &images);
     assert_eq!(v["shots_used"], serde_json::json!([0, 1, 3, 4]), "{v}");
     let dropped = v["dropped"].as_array().unwrap();
     assert_eq!(dropped.len(), 1, "{v}");
@@ -1010,28 +1002,12 @@ fn calibrate_checkerboard_takes_its_shots_from_a_log() {
     assert!(v["translation_error_cm"].as_f64().unwrap() < 2.0, "{v}");
 
     // The same shots from their files: the same extrinsic.
-    let mut args = vec![
-        "calibrate",
-        "checkerboard",
-        "--rig",
-        rig_path.as_str(),
-        "--json",
-    ];
-    let clouds: Vec<String> = dirs
-        .iter()
-        .map(|d| d.join("cloud.pcd").display().to_string())
-        .collect();
-    let images: Vec<String> = dirs
-        .iter()
-        .map(|d| d.join("image.png").display().to_string())
-        .collect();
-    args.push("--cloud");
-    args.extend(clouds.iter().map(String::as_str));
-    args.push("--image");
-    args.extend(images.iter().map(String::as_str));
-    let (ok, stdout, err) = lidarcam(&args);
-    assert!(ok, "{err}");
-    let files: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let arg = |name: &str| -> Vec<String> {
+        dirs.iter()
+            .map(|d| d.join(name).display().to_string())
+            .collect()
+    };
+    let files = calibrate_shots(&rig_path, &arg("cloud.pcd"), &arg("image.png"));
     assert_eq!(files["shots_used"], v["shots_used"], "{files}");
     for key in ["translation_m", "quaternion_xyzw"] {
         let a = v["extrinsic"][key].as_array().unwrap();

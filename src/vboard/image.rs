@@ -139,49 +139,71 @@ fn chroma_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 const GROW_TOLERANCE: f64 = 2.0;
 const GROW_PX: u8 = 3;
 
+/// Every pixel's chromaticity (r and g; b is what is left), NaN where the pixel is too dark to
+/// have one: computed once per image, for the several passes that compare colours.
+struct Chromas {
+    width: u32,
+    height: u32,
+    rg: Vec<[f32; 2]>,
+}
+
+impl Chromas {
+    fn new(img: &RgbImage, values: &Linear) -> Chromas {
+        let rg = img
+            .pixels()
+            .map(|p| {
+                pixel_chroma(values, p.0).map_or([f32::NAN; 2], |c| [c[0] as f32, c[1] as f32])
+            })
+            .collect();
+        Chromas {
+            width: img.width(),
+            height: img.height(),
+            rg,
+        }
+    }
+
+    fn at(&self, x: u32, y: u32) -> Option<[f64; 3]> {
+        let [r, g] = self.rg[(y * self.width + x) as usize];
+        (!r.is_nan()).then(|| [r as f64, g as f64, 1.0 - r as f64 - g as f64])
+    }
+}
+
 /// The pixels of the largest region whose chromaticity is within `tolerance` of `target` and
 /// nearer it than `other`, grown over neighbours within [`GROW_TOLERANCE`] times as much.
 fn colour_region(
-    img: &RgbImage,
-    lin: &Linear,
+    chromas: &Chromas,
     target: &[f64; 3],
     other: &[f64; 3],
     tolerance: f64,
 ) -> Vec<Point<i32>> {
-    // 255: within the tolerance; 128: within the growth tolerance only.
-    let mask = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-        let level = pixel_chroma(lin, img.get_pixel(x, y).0).map_or(0, |c| {
+    let (w, h) = (chromas.width, chromas.height);
+    // Within the tolerance (the core), and within the growth tolerance (the rim's candidates).
+    let mut core = image::GrayImage::new(w, h);
+    let mut near = vec![false; (w * h) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let Some(c) = chromas.at(x, y) else { continue };
             let d = chroma_distance(&c, target);
-            if d >= chroma_distance(&c, other) {
-                0
-            } else if d < tolerance {
-                255
-            } else if d < tolerance * GROW_TOLERANCE {
-                128
-            } else {
-                0
+            if d >= tolerance * GROW_TOLERANCE || d >= chroma_distance(&c, other) {
+                continue;
             }
-        });
-        image::Luma([level])
-    });
-    let core = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-        image::Luma([if mask.get_pixel(x, y).0[0] == 255 {
-            255
-        } else {
-            0
-        }])
-    });
+            near[(y * w + x) as usize] = true;
+            if d < tolerance {
+                core.put_pixel(x, y, image::Luma([255]));
+            }
+        }
+    }
     let near_core =
         imageproc::morphology::dilate(&core, imageproc::distance_transform::Norm::LInf, GROW_PX);
-    let grown = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-        let rim = mask.get_pixel(x, y).0[0] > 0 && near_core.get_pixel(x, y).0[0] > 0;
+    let grown = image::GrayImage::from_fn(w, h, |x, y| {
+        let rim = near[(y * w + x) as usize] && near_core.get_pixel(x, y).0[0] > 0;
         image::Luma([if rim { 255 } else { 0 }])
     });
     let labels = connected_components(&grown, Connectivity::Eight, image::Luma([0u8]));
     // A region's size is its count of pixels of the wing's colour; the grown rim comes with
     // it but does not make a region of rim alone win.
     let mut counts: Vec<usize> = Vec::new();
-    for (l, m) in labels.pixels().zip(mask.pixels()) {
+    for (l, m) in labels.pixels().zip(core.pixels()) {
         let l = l.0[0] as usize;
         if l > 0 && m.0[0] == 255 {
             if counts.len() <= l {
@@ -210,7 +232,7 @@ const LOOSE_TOLERANCE: f64 = 2.5;
 /// near the printed colour (the printed colour itself where no such region is big enough).
 /// `values` reads the camera's values as they are.
 fn learned_colours(
-    img: &RgbImage,
+    chromas: &Chromas,
     values: &Linear,
     board: &VBoard,
     cfg: &ImageDetectorConfig,
@@ -231,34 +253,40 @@ fn learned_colours(
         })
     };
     let nominal = printed(cfg.tone_curve);
+    let (w, h) = (chromas.width as i32, chromas.height as i32);
+    let at_border = |r: &[Point<i32>]| {
+        r.iter()
+            .any(|p| p.x <= 0 || p.y <= 0 || p.x >= w - 1 || p.y >= h - 1)
+    };
     let mut learned = nominal;
     for (i, colour) in learned.iter_mut().enumerate() {
         // The tight passes first: the loose one reaches further and can find a wall of a
-        // nearby hue instead, so it is only for a wing the tight passes miss. Of two regions
-        // big enough, one clear of the image border (where a wall or the floor runs out) is
-        // the wing rather than the larger.
-        let (w, h) = (img.width() as i32, img.height() as i32);
-        let at_border = |r: &[Point<i32>]| {
-            r.iter()
-                .any(|p| p.x <= 0 || p.y <= 0 || p.x >= w - 1 || p.y >= h - 1)
-        };
-        let mut region = Vec::new();
-        for reach in [1.0, LOOSE_TOLERANCE] {
-            let found: Vec<Vec<Point<i32>>> = [nominal, printed(other_curve)]
-                .iter()
-                .map(|target| {
-                    colour_region(
-                        img,
-                        values,
-                        &target[i],
-                        &target[1 - i],
-                        cfg.max_chroma_distance * reach,
-                    )
-                })
-                .filter(|r| r.len() >= cfg.min_area_px)
-                .collect();
-            if let Some(best) = found.into_iter().max_by_key(|r| (!at_border(r), r.len())) {
-                region = best;
+        // nearby hue instead, so it is only for a wing the tight passes miss. A region big
+        // enough and clear of the image border (where a wall or the floor runs out) is taken
+        // at once; else, of the two curves' regions, the one clear of the border, then the
+        // larger.
+        let mut region: Vec<Point<i32>> = Vec::new();
+        'passes: for reach in [1.0, LOOSE_TOLERANCE] {
+            for target in [nominal, printed(other_curve)] {
+                let found = colour_region(
+                    chromas,
+                    &target[i],
+                    &target[1 - i],
+                    cfg.max_chroma_distance * reach,
+                );
+                if found.len() < cfg.min_area_px {
+                    continue;
+                }
+                let clear = !at_border(&found);
+                if clear {
+                    region = found;
+                    break 'passes;
+                }
+                if region.is_empty() || found.len() > region.len() {
+                    region = found;
+                }
+            }
+            if !region.is_empty() {
                 break;
             }
         }
@@ -267,7 +295,7 @@ fn learned_colours(
         }
         let mut channels: [Vec<f64>; 3] = Default::default();
         for p in &region {
-            if let Some(c) = pixel_chroma(values, img.get_pixel(p.x as u32, p.y as u32).0) {
+            if let Some(c) = chromas.at(p.x as u32, p.y as u32) {
                 for k in 0..3 {
                     channels[k].push(c[k]);
                 }
@@ -730,14 +758,14 @@ pub fn detect_in_image(
     // quantisation grow when a tone curve is undone, and the colours are learned from the
     // image anyway. Edges are measured in linear light (below).
     let values = ToneCurve::Linear.linear_table();
-    let colours = learned_colours(img, &values, board, cfg);
+    let chromas = Chromas::new(img, &values);
+    let colours = learned_colours(&chromas, &values, board, cfg);
     let mut coarse = Vec::new();
     let mut areas = Vec::new();
     for wing in Wing::BOTH {
         let i = wing.index();
         let region = colour_region(
-            img,
-            &values,
+            &chromas,
             &colours[i],
             &colours[1 - i],
             cfg.max_chroma_distance,
