@@ -164,7 +164,7 @@ impl Chromas {
 
     fn at(&self, x: u32, y: u32) -> Option<[f64; 3]> {
         let [r, g] = self.rg[(y * self.width + x) as usize];
-        (!r.is_nan()).then(|| [r as f64, g as f64, 1.0 - r as f64 - g as f64])
+        (!r.is_nan()).then_some([r as f64, g as f64, 1.0 - r as f64 - g as f64])
     }
 }
 
