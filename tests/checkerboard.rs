@@ -960,19 +960,22 @@ fn calibrate_checkerboard_takes_its_shots_from_a_log() {
     let rig_path = dirs[0].join("rig.toml").display().to_string();
     let out = log_dir.join("calibrated-rig.toml").display().to_string();
     let log_arg = log.display().to_string();
-    let (ok, stdout, err) = lidarcam(&[
-        "calibrate",
-        "checkerboard",
-        "--rig",
-        &rig_path,
-        "--log",
-        &log_arg,
-        "--at",
-        "0.3,4,8.2,1700000012,100",
-        "--out",
-        &out,
-        "--json",
-    ]);
+    let calibrate_at = |at: &str| {
+        lidarcam(&[
+            "calibrate",
+            "checkerboard",
+            "--rig",
+            &rig_path,
+            "--log",
+            &log_arg,
+            "--at",
+            at,
+            "--out",
+            &out,
+            "--json",
+        ])
+    };
+    let (ok, stdout, err) = calibrate_at("0.3,4,8.2,1700000012,100");
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     let used = v["shots_used"].as_array().unwrap();
@@ -1019,18 +1022,7 @@ fn calibrate_checkerboard_takes_its_shots_from_a_log() {
     }
 
     // One shot with nothing near its time is an error, not a calibration.
-    let (ok, _, err) = lidarcam(&[
-        "calibrate",
-        "checkerboard",
-        "--rig",
-        &rig_path,
-        "--log",
-        &log_arg,
-        "--at",
-        "100",
-        "--out",
-        &out,
-    ]);
+    let (ok, _, err) = calibrate_at("100");
     assert!(!ok && err.contains("no cloud on"), "{err}");
     for d in dirs.iter().chain([&log_dir]) {
         let _ = std::fs::remove_dir_all(d);
