@@ -64,14 +64,6 @@ impl CameraProfile {
             CameraProfile::Realistic => "realistic",
         }
     }
-
-    /// The tone curve of the profile's pixel values.
-    pub fn tone_curve(self) -> crate::camera::ToneCurve {
-        match self {
-            CameraProfile::Linear => crate::camera::ToneCurve::Linear,
-            CameraProfile::Realistic => crate::camera::ToneCurve::Srgb,
-        }
-    }
 }
 
 /// The realistic profile's auto exposure: the frame's mean linear luminance is brought to
@@ -182,58 +174,55 @@ pub fn render(
     };
     // Per-row seeds drawn from the injected RNG keep the result deterministic in parallel.
     let row_seeds: Vec<u64> = (0..h).map(|_| rng.random()).collect();
-    let realistic = options.profile == CameraProfile::Realistic;
-    // Realistic: pass 1 gives linear light (0-1 at unit gain), no noise.
-    let light: Vec<Vec<[f64; 3]>> = (0..h)
-        .into_par_iter()
-        .map(|v| {
-            use rand::SeedableRng;
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(row_seeds[v]);
-            let noise = Normal::new(0.0, options.noise_sigma.max(1e-12)).expect("finite sigma");
-            (0..w)
-                .map(|u| {
-                    let mut acc = [0.0; 3];
-                    if let Some(c) = uniform(u, v) {
-                        acc = c.map(|x| x * (n * n) as f64);
-                    } else {
-                        for sy in 0..n {
-                            for sx in 0..n {
-                                // Stratified jitter: one sample in each sub-cell.
-                                let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
-                                let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
-                                let xn = grid.at(u as f64 + du, v as f64 + dv);
-                                let dir = world_from_camera.rotation * xn;
-                                let c = scene.shade(&origin, &dir);
-                                for k in 0..3 {
-                                    acc[k] += c[k];
-                                }
-                            }
-                        }
-                    }
-                    if realistic {
-                        return acc.map(|c| c * options.gain / (n * n) as f64);
-                    }
-                    let scale = options.gain * 255.0 / (n * n) as f64;
+    // What the samples of pixel (u, v) add up to, drawing its jitter from the row's RNG.
+    let pixel_light = |u: usize, v: usize, rng: &mut rand_chacha::ChaCha8Rng| -> [f64; 3] {
+        if let Some(c) = uniform(u, v) {
+            return c.map(|x| x * (n * n) as f64);
+        }
+        let mut acc = [0.0; 3];
+        for sy in 0..n {
+            for sx in 0..n {
+                // Stratified jitter: one sample in each sub-cell.
+                let du = (sx as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                let dv = (sy as f64 + rng.random::<f64>()) / n as f64 - 0.5;
+                let xn = grid.at(u as f64 + du, v as f64 + dv);
+                let dir = world_from_camera.rotation * xn;
+                let c = scene.shade(&origin, &dir);
+                for k in 0..3 {
+                    acc[k] += c[k];
+                }
+            }
+        }
+        acc
+    };
+    let rows: Vec<Vec<[u8; 3]>> = match options.profile {
+        CameraProfile::Linear => {
+            let scale = options.gain * 255.0 / (n * n) as f64;
+            map_pixels(
+                w,
+                &row_seeds,
+                options.noise_sigma,
+                &pixel_light,
+                |acc, rng, noise| {
                     acc.map(|c| {
                         let value = c * scale
                             + if options.noise_sigma > 0.0 {
-                                noise.sample(&mut rng)
+                                noise.sample(rng)
                             } else {
                                 0.0
                             };
-                        value.round().clamp(0.0, 255.0)
+                        value.round().clamp(0.0, 255.0) as u8
                     })
-                })
-                .collect()
-        })
-        .collect();
-    let rows: Vec<Vec<[u8; 3]>> = if realistic {
-        realistic_pixels(&light, options.noise_sigma, rng)
-    } else {
-        light
-            .iter()
-            .map(|row| row.iter().map(|p| p.map(|c| c as u8)).collect())
-            .collect()
+                },
+            )
+        }
+        CameraProfile::Realistic => {
+            // Linear light first (0-1 at unit gain, no noise): the exposure needs the frame.
+            let light = map_pixels(w, &row_seeds, 0.0, &pixel_light, |acc, _, _| {
+                acc.map(|c| c * options.gain / (n * n) as f64)
+            });
+            realistic_pixels(&light, options.noise_sigma, rng)
+        }
     };
     let mut img = RgbImage::new(cam.width, cam.height);
     for (v, row) in rows.iter().enumerate() {
@@ -242,6 +231,33 @@ pub fn render(
         }
     }
     img
+}
+
+/// Every row's pixels, in parallel: `light` sums a pixel's samples, `finish` turns the sum
+/// into the pixel, both drawing from the row's RNG (seeded by `row_seeds`, so the result is
+/// deterministic) in the order of the serial renderer, with `noise` of `noise_sigma`.
+fn map_pixels<T: Send>(
+    width: usize,
+    row_seeds: &[u64],
+    noise_sigma: f64,
+    light: &(dyn Fn(usize, usize, &mut rand_chacha::ChaCha8Rng) -> [f64; 3] + Sync),
+    finish: impl Fn([f64; 3], &mut rand_chacha::ChaCha8Rng, &Normal<f64>) -> T + Sync,
+) -> Vec<Vec<T>> {
+    row_seeds
+        .par_iter()
+        .enumerate()
+        .map(|(v, &seed)| {
+            use rand::SeedableRng;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let noise = Normal::new(0.0, noise_sigma.max(1e-12)).expect("finite sigma");
+            (0..width)
+                .map(|u| {
+                    let acc = light(u, v, &mut rng);
+                    finish(acc, &mut rng, &noise)
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// The realistic profile after the lens: auto exposure, vignetting, the sRGB curve, then

@@ -1,15 +1,15 @@
 //! Finding the V-board's wings in a camera image, to sub-pixel accuracy.
 //!
-//! 1. Colour segmentation, in linear light (the camera's tone curve undone): a pixel belongs
-//!    to a wing when its chromaticity (rgb / (r+g+b), which shading leaves nearly unchanged) is
-//!    near the wing's colour; the largest connected region per wing is kept. The wing's colour
-//!    as this camera sees it (its white balance, its light, a tone curve not quite the one
-//!    assumed) is learned from the image: a loose pass near the printed colour finds the wing,
-//!    the median chromaticity of its pixels is the colour the tight pass looks for.
+//! 1. Colour segmentation, on the camera's own values: a pixel belongs to a wing when its
+//!    chromaticity (rgb / (r+g+b), which shading leaves nearly unchanged) is near the wing's
+//!    colour; the largest connected region per wing is kept, grown over its rim. The wing's
+//!    colour as this camera sees it (its white balance, its light, its tone curve) is learned
+//!    from the image: a pass near the printed colour finds the wing, the median chromaticity
+//!    of its pixels is the colour the final pass looks for.
 //! 2. A coarse quadrilateral: the region's convex hull, reduced to the four vertices whose
 //!    removal would lose the most area. Corners are labelled by which edge the two wings share
 //!    (the fold) and by image height.
-//! 3. Sub-pixel edges: across each edge, row by row (or column by column), the edge position is
+//! 3. Sub-pixel edges, in linear light (the rig's tone curve undone): across each edge, row by row (or column by column), the edge position is
 //!    the summed area coverage of a linear colour score, which is exact for a straight edge
 //!    seen through a box filter (an anti-aliased render, or a sensor's pixel area). Edge points
 //!    are undistorted (when the intrinsics are known) and fitted with lines, with outliers
@@ -114,17 +114,11 @@ fn linear(lin: &Linear, rgb: [u8; 3]) -> [f64; 3] {
     rgb.map(|c| lin[c as usize])
 }
 
-/// A pixel's chromaticity in linear light; none for a pixel too dark to have a reliable
-/// colour, judged on the camera's own values (linear light would cut a dim wing that a
-/// camera's curve shows clearly).
-fn pixel_chroma(lin: &Linear, rgb: [u8; 3]) -> Option<[f64; 3]> {
+/// A pixel's chromaticity on the camera's own values; none for a pixel too dark to have a
+/// reliable colour.
+fn pixel_chroma(rgb: [u8; 3]) -> Option<[f64; 3]> {
     let s = rgb[0] as f64 + rgb[1] as f64 + rgb[2] as f64;
-    if s <= 40.0 {
-        return None;
-    }
-    let c = linear(lin, rgb);
-    let t = c[0] + c[1] + c[2];
-    (t > 0.0).then(|| [c[0] / t, c[1] / t, c[2] / t])
+    (s > 40.0).then(|| [rgb[0] as f64 / s, rgb[1] as f64 / s, rgb[2] as f64 / s])
 }
 
 fn chroma_distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
@@ -148,12 +142,10 @@ struct Chromas {
 }
 
 impl Chromas {
-    fn new(img: &RgbImage, values: &Linear) -> Chromas {
+    fn new(img: &RgbImage) -> Chromas {
         let rg = img
             .pixels()
-            .map(|p| {
-                pixel_chroma(values, p.0).map_or([f32::NAN; 2], |c| [c[0] as f32, c[1] as f32])
-            })
+            .map(|p| pixel_chroma(p.0).map_or([f32::NAN; 2], |c| [c[0] as f32, c[1] as f32]))
             .collect();
         Chromas {
             width: img.width(),
@@ -230,13 +222,7 @@ const LOOSE_TOLERANCE: f64 = 2.5;
 
 /// Each wing's colour as this image shows it: the median chromaticity of the largest region
 /// near the printed colour (the printed colour itself where no such region is big enough).
-/// `values` reads the camera's values as they are.
-fn learned_colours(
-    chromas: &Chromas,
-    values: &Linear,
-    board: &VBoard,
-    cfg: &ImageDetectorConfig,
-) -> [[f64; 3]; 2] {
+fn learned_colours(chromas: &Chromas, board: &VBoard, cfg: &ImageDetectorConfig) -> [[f64; 3]; 2] {
     // The print as this camera's values would show it under white light: through the rig's
     // tone curve first, then through the other one (a rig that names the wrong curve costs a
     // tight pass, not the wing).
@@ -249,10 +235,11 @@ fn learned_colours(
             let rgb = board
                 .wing_rgb(w)
                 .map(|c| (255.0 * curve.encode(c as f64 / 255.0)).round() as u8);
-            pixel_chroma(values, rgb).unwrap_or([1.0 / 3.0; 3])
+            pixel_chroma(rgb).unwrap_or([1.0 / 3.0; 3])
         })
     };
     let nominal = printed(cfg.tone_curve);
+    let candidates = [nominal, printed(other_curve)];
     let (w, h) = (chromas.width as i32, chromas.height as i32);
     let at_border = |r: &[Point<i32>]| {
         r.iter()
@@ -261,32 +248,25 @@ fn learned_colours(
     let mut learned = nominal;
     for (i, colour) in learned.iter_mut().enumerate() {
         // The tight passes first: the loose one reaches further and can find a wall of a
-        // nearby hue instead, so it is only for a wing the tight passes miss. A region big
-        // enough and clear of the image border (where a wall or the floor runs out) is taken
-        // at once; else, of the two curves' regions, the one clear of the border, then the
-        // larger.
+        // nearby hue instead, so it is only for a wing the tight passes miss. Of the two
+        // curves' regions big enough, the one clear of the image border (where a wall or the
+        // floor runs out), then the larger: a wall's blob can be clear of the border too, so
+        // both are looked at.
         let mut region: Vec<Point<i32>> = Vec::new();
-        'passes: for reach in [1.0, LOOSE_TOLERANCE] {
-            for target in [nominal, printed(other_curve)] {
-                let found = colour_region(
+        for reach in [1.0, LOOSE_TOLERANCE] {
+            let found = candidates.iter().map(|target| {
+                colour_region(
                     chromas,
                     &target[i],
                     &target[1 - i],
                     cfg.max_chroma_distance * reach,
-                );
-                if found.len() < cfg.min_area_px {
-                    continue;
-                }
-                let clear = !at_border(&found);
-                if clear {
-                    region = found;
-                    break 'passes;
-                }
-                if region.is_empty() || found.len() > region.len() {
-                    region = found;
-                }
-            }
-            if !region.is_empty() {
+                )
+            });
+            if let Some(best) = found
+                .filter(|r| r.len() >= cfg.min_area_px)
+                .max_by_key(|r| (!at_border(r), r.len()))
+            {
+                region = best;
                 break;
             }
         }
@@ -757,9 +737,8 @@ pub fn detect_in_image(
     // Colours are compared on the camera's own values: JPEG's colour noise and a dim wing's
     // quantisation grow when a tone curve is undone, and the colours are learned from the
     // image anyway. Edges are measured in linear light (below).
-    let values = ToneCurve::Linear.linear_table();
-    let chromas = Chromas::new(img, &values);
-    let colours = learned_colours(&chromas, &values, board, cfg);
+    let chromas = Chromas::new(img);
+    let colours = learned_colours(&chromas, board, cfg);
     let mut coarse = Vec::new();
     let mut areas = Vec::new();
     for wing in Wing::BOTH {
