@@ -21,7 +21,14 @@ fn main() {
     let frames = if quick { 3 } else { 60 };
     let detector = ContourDetector::shipped().expect("the shipped model");
     let views: Vec<image::RgbImage> = (0..frames.min(12))
-        .map(|i| render_contour_sample(4242, i as u64).image)
+        .map(|i| {
+            render_contour_sample(
+                4242,
+                i as u64,
+                lidarcam::sim::camera::CameraProfile::Realistic,
+            )
+            .image
+        })
         .collect();
     for (label, resize) in [
         ("320x320 view", None),

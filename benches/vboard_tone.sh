@@ -4,8 +4,8 @@
 # For each seed, the same poses rendered by `sim vboard --camera linear` and
 # `--camera realistic` (auto exposure, vignetting, the sRGB curve, noise after it), and the
 # realistic images saved as JPEG at quality 85 (python3 with OpenCV, as a camera driver's
-# compressed frames); each calibrated with the rig as shipped (tone_curve linear) and with
-# `tone_curve = "srgb"`. Prints per seed and case the poses used and held-out RMS per LiDAR,
+# compressed frames); each calibrated with the rig as shipped (`tone_curve = "srgb"`) and with
+# `tone_curve = "linear"`. Prints per seed and case the poses used and held-out RMS per LiDAR,
 # the errors against the truth, then the medians over the seeds. Needs a release build
 # (`cargo build --release`), python3 and OpenCV (`pip install opencv-python-headless`).
 # LIDARCAM overrides the binary.
@@ -15,9 +15,9 @@ RIG=$(dirname "$0")/../calib/kobuki-two-rplidar.toml
 [ $# -gt 0 ] || set -- 7301 1 2 3 4
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
-# The shipped rig with its camera's tone curve set to sRGB.
-sed 's/^\[\[camera\]\]$/[[camera]]\ntone_curve = "srgb"/' "$RIG" >"$WORK/rig-srgb.toml"
-grep -q '^tone_curve = "srgb"' "$WORK/rig-srgb.toml"
+# The shipped rig (sRGB) with its camera's tone curve set to linear.
+sed 's/^tone_curve = "srgb"$/tone_curve = "linear"/' "$RIG" >"$WORK/rig-linear.toml"
+grep -q '^tone_curve = "linear"' "$WORK/rig-linear.toml"
 for seed in "$@"; do
     "$BIN" sim vboard --rig "$RIG" --seed "$seed" --camera linear --out "$WORK/linear-$seed" >/dev/null
     "$BIN" sim vboard --rig "$RIG" --seed "$seed" --camera realistic --out "$WORK/realistic-$seed" >/dev/null
@@ -30,9 +30,9 @@ for f in glob.glob(sys.argv[1] + "/pose_*/camera.png"):
     open(f, "wb").write(buf.tobytes())  # the session reads images by their bytes
 EOF
     for images in linear realistic jpeg85; do
-        for rig in shipped srgb; do
+        for rig in linear srgb; do
             r=$RIG
-            [ $rig = srgb ] && r=$WORK/rig-srgb.toml
+            [ $rig = linear ] && r=$WORK/rig-linear.toml
             if "$BIN" calibrate vboard --rig "$r" --data "$WORK/$images-$seed" --json \
                 --out "$WORK/out-$images-$rig-$seed/rig.toml" >"$WORK/$images-$rig-$seed.json" 2>"$WORK/err"; then
                 :
@@ -48,10 +48,10 @@ work, seeds = sys.argv[1], sys.argv[2:]
 rows = {}
 print(f"{'images':<10} {'rig curve':<9} {'seed':>5}  {'low poses':>9} {'held px':>7} {'rot':>6} {'cm':>5}  {'high poses':>10} {'held px':>7} {'rot':>6} {'cm':>5}")
 for images in ["linear", "realistic", "jpeg85"]:
-    for rig in ["shipped", "srgb"]:
+    for rig in ["linear", "srgb"]:
         for seed in seeds:
             v = json.load(open(f"{work}/{images}-{rig}-{seed}.json"))
-            curve = "srgb" if rig == "srgb" else "linear"
+            curve = rig
             if "error" in v:
                 print(f"{images:<10} {curve:<9} {seed:>5}  failed: {v['error']}")
                 continue

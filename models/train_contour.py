@@ -141,6 +141,11 @@ def load(dirname):
     return np.stack(xs), np.stack(ys)
 
 
+def load_all(dirnames):
+    parts = [load(d) for d in dirnames]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
 def to_tensor(x_u8):
     x = torch.from_numpy(x_u8).float().permute(0, 3, 1, 2) / 255.0
     mean = torch.tensor(MEAN).view(1, 3, 1, 1)
@@ -176,8 +181,9 @@ def count_macs(model):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--train", required=True)
-    ap.add_argument("--val", required=True)
+    # Several directories are joined (views of both camera profiles).
+    ap.add_argument("--train", required=True, nargs="+")
+    ap.add_argument("--val", required=True, nargs="+")
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-3)
@@ -189,8 +195,8 @@ def main():
     np.random.seed(args.seed)
     torch.set_num_threads(args.threads)
 
-    xtr, ytr = load(args.train)
-    xva, yva = load(args.val)
+    xtr, ytr = load_all(args.train)
+    xva, yva = load_all(args.val)
     print(f"train {len(xtr)} images, val {len(xva)}; outline pixels {ytr.mean():.4f}")
     net = ContourNet()
     params = sum(p.numel() for p in net.parameters())

@@ -26,6 +26,7 @@ use crate::geometry::{Pose3, rotation_error_deg};
 use crate::lidar3d::Lidar3dModel;
 use crate::rig::{Rig, default_rig};
 use crate::session::Session;
+use crate::sim::camera::CameraProfile;
 use crate::sim::checkerboard::{
     CheckerboardSimConfig, CheckerboardTruth, checkerboard_camera_with, heldout_errors,
     simulate_checkerboard,
@@ -90,6 +91,9 @@ pub struct CompareOptions {
     /// The robot camera's lens: plumb_bob (the default rig's), or the same camera through an
     /// equidistant lens of f = 320 px or with rational_polynomial distortion.
     pub lens: LensModel,
+    /// What the robot camera does after the lens, for every method (the rig states its tone
+    /// curve). Default realistic.
+    pub camera: CameraProfile,
 }
 
 impl Default for CompareOptions {
@@ -97,6 +101,7 @@ impl Default for CompareOptions {
         CompareOptions {
             lidar3d: None,
             lens: LensModel::PlumbBob,
+            camera: CameraProfile::Realistic,
         }
     }
 }
@@ -145,7 +150,8 @@ pub fn compare(seed: u64, dir: &Path) -> Result<Comparison, String> {
 
 /// [`compare`] with another 3D LiDAR beside the Avia, or another lens.
 pub fn compare_with(seed: u64, dir: &Path, options: &CompareOptions) -> Result<Comparison, String> {
-    let rig: Rig = rig_with_lens(options.lens)?;
+    let mut rig: Rig = rig_with_lens(options.lens)?;
+    rig.set_tone_curve(options.camera.tone_curve());
     let cam_spec = rig.cameras.first().ok_or("the default rig has no camera")?;
     let cam = cam_spec
         .model()
@@ -153,7 +159,8 @@ pub fn compare_with(seed: u64, dir: &Path, options: &CompareOptions) -> Result<C
     let mut methods = Vec::new();
 
     // 2D: the V-board session.
-    let config = VBoardSessionConfig::new(15, seed);
+    let mut config = VBoardSessionConfig::new(15, seed);
+    config.camera_profile = options.camera;
     let sim = simulate_vboard_session(&rig, &config).map_err(|e| e.to_string())?;
     let session = Session::write(
         &dir.join("vboard"),
@@ -216,6 +223,7 @@ pub fn compare_with(seed: u64, dir: &Path, options: &CompareOptions) -> Result<C
     shot_config.camera = Some((cam, base_from_camera, cam_spec.base_from_camera()));
     shot_config.lidar_nominal = Some(mast_lidar());
     shot_config.distance_m = (1.3, 2.2);
+    shot_config.camera_profile = options.camera;
     let shot = simulate_checkerboard(&shot_config);
     let gray = gray_f32(&image::DynamicImage::ImageRgb8(shot.image.clone()));
     let board = shot.truth.board;
@@ -262,6 +270,7 @@ pub fn compare_with(seed: u64, dir: &Path, options: &CompareOptions) -> Result<C
             &cam,
             &base_from_camera,
             &cam_spec.base_from_camera(),
+            options.camera,
         ));
     }
     Ok(Comparison {
@@ -317,6 +326,7 @@ fn other_lidar3d(
     cam: &PinholeCamera,
     base_from_camera: &Pose3,
     camera_nominal: &Pose3,
+    camera: CameraProfile,
 ) -> Vec<MethodResult> {
     let nominal = camera_nominal.inverse() * mast_lidar();
     let shots = if model.sparse_rings() { 20 } else { 1 };
@@ -330,6 +340,7 @@ fn other_lidar3d(
             c
         };
         config.shot = k;
+        config.camera_profile = camera;
         config.camera = Some((*cam, *base_from_camera, *camera_nominal));
         config.lidar_nominal = Some(mast_lidar());
         sims.push(simulate_checkerboard(&config));

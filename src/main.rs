@@ -59,6 +59,8 @@ enum Command {
         /// Print one JSON object instead of the table.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        camera: SimCamera,
     },
     /// Simulate sensor data.
     Sim {
@@ -139,7 +141,20 @@ enum Command {
         out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        camera: SimCamera,
     },
+}
+
+/// The simulated camera of every command that renders one.
+#[derive(clap::Args, Clone, Copy)]
+struct SimCamera {
+    /// The camera: `realistic` (the default: auto exposure, vignetting, the sRGB tone curve,
+    /// noise after it, frames in logs as JPEG at quality 85; calibrate with a rig whose camera
+    /// says `tone_curve = "srgb"`, as the shipped rig does) or `linear` (values linear in
+    /// light, frames in logs as PNG).
+    #[arg(long = "camera", value_parser = camera_profile, default_value = "realistic")]
+    profile: lidarcam::sim::camera::CameraProfile,
 }
 
 #[derive(Subcommand)]
@@ -167,6 +182,8 @@ enum SimCommand {
         /// fisheye about 150 degrees across).
         #[arg(long, value_parser = lens_model, default_value = "plumb_bob")]
         camera_model: lidarcam::camera::LensModel,
+        #[command(flatten)]
+        camera: SimCamera,
     },
     /// A single checkerboard shot for 3D LiDAR to camera calibration: DIR/cloud.pcd,
     /// DIR/image.png, DIR/rig.toml (extrinsic unknown), DIR/truth.toml, DIR/intensity.png.
@@ -199,6 +216,8 @@ enum SimCommand {
         /// about its normal.
         #[arg(long)]
         panel: bool,
+        #[command(flatten)]
+        camera: SimCamera,
     },
     /// Training or evaluation data for the contour detector: DIR/images, DIR/labels (object
     /// outlines, 255 on 0) and DIR/masks (instance ids), 320x320 PNGs.
@@ -210,6 +229,8 @@ enum SimCommand {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        camera: SimCamera,
     },
     /// The robot driving past known objects: scans of every LiDAR, camera frames, odometry
     /// and the truth, as an MCAP log like `record` writes.
@@ -228,6 +249,8 @@ enum SimCommand {
         fps: f64,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        camera: SimCamera,
     },
     /// A V-board calibration session: per pose, scans of each LiDAR and one image, plus the
     /// truth (--out DIR); or a log of the board carried from pose to pose (--log OUT.mcap).
@@ -267,11 +290,8 @@ enum SimCommand {
         /// of the same robot with `sim drive --rig`.
         #[arg(long)]
         as_built_rig: Option<PathBuf>,
-        /// The camera: `linear` (values linear in light) or `realistic` (auto exposure,
-        /// vignetting, the sRGB tone curve, noise after it; calibrate with a rig whose camera
-        /// says `tone_curve = "srgb"`). Session images only; a log's frames stay linear.
-        #[arg(long, value_parser = camera_profile, default_value = "linear")]
-        camera: lidarcam::sim::camera::CameraProfile,
+        #[command(flatten)]
+        camera: SimCamera,
         /// With --log: print one JSON object about the log.
         #[arg(long)]
         json: bool,
@@ -418,11 +438,13 @@ fn run() -> Result<()> {
             camera_model,
             out,
             json,
+            camera,
         } => cli::checkerboard::run_compare(
             seed,
             &lidarcam::compare::CompareOptions {
                 lidar3d,
                 lens: camera_model,
+                camera: camera.profile,
             },
             out,
             json,
@@ -437,6 +459,7 @@ fn run() -> Result<()> {
                     jpeg_quality,
                     hands,
                     camera_model,
+                    camera,
                 },
         } => cli::checkerboard::run_sim_intrinsics(
             views,
@@ -446,6 +469,7 @@ fn run() -> Result<()> {
                 glare,
                 jpeg_quality,
                 hands,
+                camera: camera.profile,
             },
             camera_model,
         )?,
@@ -493,11 +517,14 @@ fn run() -> Result<()> {
             poses,
             drive_seconds,
             json,
+            camera,
         } => {
             let start = Instant::now();
-            let rig = default_rig();
+            let mut rig = default_rig();
+            rig.set_tone_curve(camera.profile.tone_curve());
             let mut cfg = VBoardSessionConfig::new(poses, seed);
             cfg.seed = seed;
+            cfg.camera_profile = camera.profile;
             let sim = simulate_vboard_session(&rig, &cfg).context("simulating the session")?;
             let session_dir = out.join("session");
             let session = Session::write(
@@ -525,6 +552,7 @@ fn run() -> Result<()> {
                 let mut dcfg = lidarcam::sim::drive::DriveConfig::new(drive_seconds, seed);
                 // One sample per pixel: the demo renders in seconds, the detector copes.
                 dcfg.samples_per_side = 1;
+                dcfg.camera_profile = camera.profile;
                 lidarcam::sim::drive::simulate_drive(&as_built, &dcfg, &log)
                     .context("simulating the drive")?;
                 let result = cli::map::map_log(
@@ -599,6 +627,7 @@ fn run() -> Result<()> {
                     shot,
                     camera_model,
                     panel,
+                    camera,
                 },
         } => {
             let mut config = if panel {
@@ -611,14 +640,22 @@ fn run() -> Result<()> {
             config.occluded = occluded;
             config.at_border = at_border;
             config.duration_s = duration;
+            config.camera_profile = camera.profile;
             cli::checkerboard::run_sim_checkerboard(&config, out)?
         }
         Command::Sim {
-            what: SimCommand::Contours { count, seed, out },
+            what:
+                SimCommand::Contours {
+                    count,
+                    seed,
+                    out,
+                    camera,
+                },
         } => {
             let start = Instant::now();
-            let objects = lidarcam::sim::contours::write_contour_dataset(&out, count, seed)
-                .with_context(|| format!("writing {}", out.display()))?;
+            let objects =
+                lidarcam::sim::contours::write_contour_dataset(&out, count, seed, camera.profile)
+                    .with_context(|| format!("writing {}", out.display()))?;
             let total: usize = objects.iter().map(|o| o.len()).sum();
             println!(
                 "wrote {count} views with {total} objects to {} in {:.1} s",
@@ -635,6 +672,7 @@ fn run() -> Result<()> {
                     seed,
                     fps,
                     json,
+                    camera,
                 },
         } => {
             lidarcam::output_file::refuse_overlap(
@@ -644,6 +682,7 @@ fn run() -> Result<()> {
             let rig_file = Rig::load(&rig)?;
             let mut cfg = lidarcam::sim::drive::DriveConfig::new(seconds, seed);
             cfg.camera_fps = fps;
+            cfg.camera_profile = camera.profile;
             let start = Instant::now();
             let report = lidarcam::sim::drive::simulate_drive(&rig_file, &cfg, &out)?;
             if json {
@@ -707,7 +746,7 @@ fn run() -> Result<()> {
             cfg.lidar_model = lidar_model;
             cfg.lidar_noise = noise;
             cfg.perturb_mounting = !exact_mounting;
-            cfg.camera_profile = camera;
+            cfg.camera_profile = camera.profile;
             if poses == 0 {
                 bail!("--poses must be at least 1");
             }

@@ -510,6 +510,14 @@ fn topic_problem(topic: &str) -> Option<String> {
 }
 
 impl Rig {
+    /// States `curve` as the tone curve of every camera (a simulated rig whose camera profile
+    /// is known).
+    pub fn set_tone_curve(&mut self, curve: crate::camera::ToneCurve) {
+        for camera in &mut self.cameras {
+            camera.tone_curve = Some(curve);
+        }
+    }
+
     /// Parses and checks a rig from TOML text; `path` is only used in messages.
     pub fn from_toml_str(src: &str, path: &Path) -> Result<Rig, RigError> {
         let rig: Rig = toml::from_str(src).map_err(|source| {

@@ -41,7 +41,7 @@ fn tolerant_pr(pred: &GrayImage, truth: &GrayImage, r: i32) -> (f64, f64) {
 fn labels_are_exact_outlines_of_the_instance_masks() {
     let _exclusive = crate::common::cpu_exclusive();
     for index in 0..6 {
-        let s = render_contour_sample(7, index);
+        let s = render_contour_sample(7, index, lidarcam::sim::camera::CameraProfile::Linear);
         assert_eq!(s.image.dimensions(), (SIZE, SIZE));
         assert!(!s.objects.is_empty() && s.objects.len() <= 3);
         let (w, h) = (SIZE as i64, SIZE as i64);
@@ -78,9 +78,15 @@ fn labels_are_exact_outlines_of_the_instance_masks() {
         }
     }
     // Any view renders alone, the same every time.
-    let a = render_contour_sample(7, 3);
-    assert_eq!(a.image, render_contour_sample(7, 3).image);
-    assert_ne!(a.image, render_contour_sample(8, 3).image);
+    let a = render_contour_sample(7, 3, lidarcam::sim::camera::CameraProfile::Linear);
+    assert_eq!(
+        a.image,
+        render_contour_sample(7, 3, lidarcam::sim::camera::CameraProfile::Linear).image
+    );
+    assert_ne!(
+        a.image,
+        render_contour_sample(8, 3, lidarcam::sim::camera::CameraProfile::Linear).image
+    );
 }
 
 #[test]
@@ -89,7 +95,7 @@ fn the_paper_pipeline_recovers_most_outlines() {
     // Median over views: the pipeline is a labelling aid, not the detector.
     let mut f = Vec::new();
     for index in 0..12 {
-        let s = render_contour_sample(11, index);
+        let s = render_contour_sample(11, index, lidarcam::sim::camera::CameraProfile::Linear);
         let r = paper_label(&s.image, &LabelOptions::default());
         let (p, rc) = tolerant_pr(&r.label, &s.label, 2);
         f.push(if p + rc > 0.0 {
@@ -127,7 +133,13 @@ fn sim_contours_and_contour_label_commands() {
             assert_eq!((img.width(), img.height()), (SIZE, SIZE), "{}", p.display());
         }
     }
-    let written = write_contour_dataset(&tempdir("contours-lib"), 1, 5).unwrap();
+    let written = write_contour_dataset(
+        &tempdir("contours-lib"),
+        1,
+        5,
+        lidarcam::sim::camera::CameraProfile::Linear,
+    )
+    .unwrap();
     assert_eq!(written.len(), 1);
     let label = dir.join("label.png");
     let (ok, out, err) = lidarcam(&[
@@ -206,30 +218,40 @@ mod detector {
     #[test]
     fn the_shipped_model_finds_outlines_on_fresh_views() {
         let _exclusive = crate::common::cpu_exclusive();
-        // A seed training never saw (training used 100, validation 200).
-        let dir = tempdir("contour-fresh");
-        write_contour_dataset(&dir, 24, 9001).unwrap();
+        use lidarcam::sim::camera::CameraProfile;
         let detector = ContourDetector::shipped().unwrap();
-        let r = evaluate_dataset(&detector, &dir, None).unwrap();
-        println!(
-            "shipped model on 24 fresh views: ODS F {:.3}, OIS F {:.3}, AP {:.3}, MSE {:.4}, Canny ODS F {:.3}",
-            r.ods_f, r.ois_f, r.ap, r.mse, r.canny_ods_f
-        );
-        assert!(r.ods_f > 0.7, "ODS F {:.3}", r.ods_f);
-        assert!(
-            r.ods_f > r.canny_ods_f + 0.1,
-            "{:.3} vs Canny {:.3}",
-            r.ods_f,
-            r.canny_ods_f
-        );
-        assert!(r.mse < 0.0469, "MSE {:.4}", r.mse);
+        // A seed training never saw, through either camera: the realistic one (the sRGB
+        // curve, auto exposure, JPEG) is what the simulator's logs and real frames show.
+        for profile in [CameraProfile::Linear, CameraProfile::Realistic] {
+            let dir = tempdir(&format!("contour-fresh-{}", profile.name()));
+            write_contour_dataset(&dir, 24, 9001, profile).unwrap();
+            let r = evaluate_dataset(&detector, &dir, None).unwrap();
+            println!(
+                "shipped model on 24 fresh {} views: ODS F {:.3}, OIS F {:.3}, AP {:.3}, MSE {:.4}, Canny ODS F {:.3}",
+                profile.name(),
+                r.ods_f,
+                r.ois_f,
+                r.ap,
+                r.mse,
+                r.canny_ods_f
+            );
+            assert!(r.ods_f > 0.7, "{}: ODS F {:.3}", profile.name(), r.ods_f);
+            assert!(
+                r.ods_f > r.canny_ods_f + 0.1,
+                "{}: {:.3} vs Canny {:.3}",
+                profile.name(),
+                r.ods_f,
+                r.canny_ods_f
+            );
+            assert!(r.mse < 0.0469, "{}: MSE {:.4}", profile.name(), r.mse);
+        }
     }
 
     #[test]
     fn any_image_size_maps_back_to_its_pixels() {
         let _exclusive = crate::common::cpu_exclusive();
         let detector = ContourDetector::shipped().unwrap();
-        let s = render_contour_sample(9002, 0);
+        let s = render_contour_sample(9002, 0, lidarcam::sim::camera::CameraProfile::Linear);
         let wide =
             image::imageops::resize(&s.image, 640, 360, image::imageops::FilterType::Triangle);
         let d = detector.detect(&wide).unwrap();
@@ -258,7 +280,13 @@ mod detector {
 fn contour_detect_and_eval_commands_print_their_fields() {
     let _exclusive = crate::common::cpu_exclusive();
     let dir = tempdir("contour-cli-detect");
-    write_contour_dataset(&dir, 3, 9003).unwrap();
+    write_contour_dataset(
+        &dir,
+        3,
+        9003,
+        lidarcam::sim::camera::CameraProfile::Realistic,
+    )
+    .unwrap();
     let overlay = dir.join("overlay.png");
     let img = dir.join("images/0000.png");
     let (ok, out, err) = lidarcam(&[

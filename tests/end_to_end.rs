@@ -84,21 +84,27 @@ fn a_fisheye_camera_meets_the_same_targets() {
     assert_targets(&reports, 12);
 }
 
-/// The same targets through a realistic camera (auto exposure, vignetting, the sRGB tone
-/// curve, noise after the curve), calibrated with a rig whose camera says so
-/// (`tone_curve = "srgb"`), on the seed that lost every pose before (7301) and two others.
+/// The same targets through the simulator's first camera, linear in light (`--camera
+/// linear`), calibrated with a rig that says so (`tone_curve = "linear"`); the default is the
+/// realistic camera (auto exposure, vignetting, the sRGB curve, noise after it), which the
+/// tests above use with the shipped rig's `tone_curve = "srgb"`.
 #[test]
-fn a_camera_with_the_srgb_tone_curve_meets_the_same_targets() {
+fn a_linear_camera_meets_the_same_targets() {
     let _exclusive = crate::common::cpu_exclusive();
     let mut rig = crate::common::rig();
-    rig.cameras[0].tone_curve = Some(lidarcam::camera::ToneCurve::Srgb);
+    assert_eq!(
+        rig.cameras[0].tone_curve,
+        Some(lidarcam::camera::ToneCurve::Srgb),
+        "the shipped rig states its camera's curve"
+    );
+    rig.set_tone_curve(lidarcam::camera::ToneCurve::Linear);
     let reports: Vec<VBoardReport> = [7301, 1, 2]
         .into_iter()
         .map(|seed| {
             let mut config = lidarcam::sim::VBoardSessionConfig::new(15, seed);
-            config.camera_profile = lidarcam::sim::camera::CameraProfile::Realistic;
+            config.camera_profile = lidarcam::sim::camera::CameraProfile::Linear;
             let sim = lidarcam::sim::simulate_vboard_session(&rig, &config).unwrap();
-            calibrate_simulated(&sim, &rig, &format!("e2e-srgb-{seed}"))
+            calibrate_simulated(&sim, &rig, &format!("e2e-linear-{seed}"))
         })
         .collect();
     assert_targets(&reports, 13);

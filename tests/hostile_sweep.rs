@@ -35,6 +35,8 @@ struct Valid {
     shot_rig: PathBuf,
     cloud: PathBuf,
     image: PathBuf,
+    /// The shot as a log: its cloud as a `PointCloud2` and its image as a frame, at 0 s.
+    shot_log: PathBuf,
     views: Vec<PathBuf>,
     capture: PathBuf,
     model: PathBuf,
@@ -60,6 +62,46 @@ fn valid() -> Valid {
     ]);
     let shot = dir.join("shot");
     run(&["sim", "checkerboard", "--out", &s(&shot)]);
+    let shot_log = dir.join("shot.mcap");
+    {
+        use lidarcam::log::convert::{cloud_msg, png_frame_msg};
+        use lidarcam::sim::checkerboard::{CheckerboardSimConfig, simulate_checkerboard};
+        // The shot `sim checkerboard` wrote (its defaults), on the topics its rig names.
+        let shot = simulate_checkerboard(&CheckerboardSimConfig::new(
+            lidarcam::lidar3d::Lidar3dModel::Avia,
+            1,
+        ));
+        let t = 1_700_000_000.0;
+        let mut w = lidarcam::log::mcap_log::LogWriter::create(&shot_log).unwrap();
+        let cloud_topic = shot.rig.lidar3d.as_ref().unwrap().topic();
+        w.write(
+            &cloud_topic,
+            1_700_000_000_000_000_000,
+            &cloud_msg(&shot.cloud, t, "lidar"),
+        )
+        .unwrap();
+        let frame = png_frame_msg(&shot.image, t, "camera").unwrap();
+        w.write(
+            &shot.rig.cameras[0].topics().compressed,
+            1_700_000_000_000_000_000,
+            &frame,
+        )
+        .unwrap();
+        w.finish().unwrap();
+    }
+    // The valid log calibrates, so the slot's failures are the hostile input's.
+    run(&[
+        "calibrate",
+        "checkerboard",
+        "--rig",
+        &s(&shot.join("rig.toml")),
+        "--log",
+        &s(&shot_log),
+        "--at",
+        "0",
+        "--out",
+        &s(&dir.join("shot-log-rig.toml")),
+    ]);
     let views_dir = dir.join("views");
     run(&["sim", "intrinsics", "--views", "3", "--out", &s(&views_dir)]);
     let mut views: Vec<PathBuf> = std::fs::read_dir(views_dir.join("images"))
@@ -74,6 +116,7 @@ fn valid() -> Valid {
         shot_rig: shot.join("rig.toml"),
         cloud: shot.join("cloud.pcd"),
         image: shot.join("image.png"),
+        shot_log,
         views,
         capture: manifest("fuzz/seeds/rplidar_stream/a1-express-capture"),
         model: manifest("models/contour.onnx"),
@@ -294,6 +337,23 @@ fn slots(v: &Valid, out: &Path) -> Vec<Slot> {
                 "--json",
             ],
             Some(&v.image),
+        ),
+        slot(
+            "calibrate checkerboard --log",
+            &[
+                "calibrate",
+                "checkerboard",
+                "--rig",
+                &shot_rig,
+                "--log",
+                "{}",
+                "--at",
+                "0",
+                "--out",
+                &o("checkerboard-log.toml"),
+                "--json",
+            ],
+            Some(&v.shot_log),
         ),
         // Clouds, captures, models.
         slot(

@@ -239,21 +239,14 @@ impl CameraSource {
                         &sim.options,
                         &mut rng,
                     );
-                    let mut png = Vec::new();
-                    if let Err(e) =
-                        image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                    {
-                        note(format!("encoding a frame: {e}"));
-                        continue;
-                    }
                     let stamp = sim.unix_at_epoch + t;
-                    let msg = CompressedImageMsg {
-                        header: Header {
-                            stamp: Time::from_secs_f64(stamp),
-                            frame_id: frame_id.to_string(),
-                        },
-                        format: "png".into(),
-                        data: png,
+                    // As the camera's driver sends it: JPEG from the realistic camera.
+                    let msg = match sim.options.profile.frame_msg(&image, stamp, frame_id) {
+                        Ok(msg) => msg,
+                        Err(e) => {
+                            note(format!("encoding a frame: {e}"));
+                            continue;
+                        }
                     };
                     if !send(stamp, msg) {
                         return;

@@ -148,6 +148,8 @@ impl EmulatedWorld {
                 fps: options.camera_fps,
                 options: RenderOptions {
                     samples_per_side: options.samples_per_side,
+                    // A real camera's frames: the sRGB curve, auto exposure, JPEG.
+                    profile: crate::sim::camera::CameraProfile::Realistic,
                     ..RenderOptions::default()
                 },
                 seed: options.seed,

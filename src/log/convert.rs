@@ -26,14 +26,37 @@ pub fn png_frame_msg(
 ) -> Result<CompressedImageMsg, image::ImageError> {
     let mut png = Vec::new();
     image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    Ok(CompressedImageMsg {
+    Ok(compressed_frame(stamp_s, frame_id, "png", png))
+}
+
+/// A camera frame as a JPEG `CompressedImage` at `quality` (1-100), as usb_cam,
+/// v4l2_camera and image_transport's compressed plugin publish frames.
+pub fn jpeg_frame_msg(
+    image: &image::RgbImage,
+    stamp_s: f64,
+    frame_id: &str,
+    quality: u8,
+) -> Result<CompressedImageMsg, image::ImageError> {
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality.clamp(1, 100))
+        .encode_image(image)?;
+    Ok(compressed_frame(stamp_s, frame_id, "jpeg", jpeg))
+}
+
+fn compressed_frame(
+    stamp_s: f64,
+    frame_id: &str,
+    format: &str,
+    data: Vec<u8>,
+) -> CompressedImageMsg {
+    CompressedImageMsg {
         header: Header {
             stamp: Time::from_secs_f64(stamp_s),
             frame_id: frame_id.to_string(),
         },
-        format: "png".into(),
-        data: png,
-    })
+        format: format.into(),
+        data,
+    }
 }
 
 pub fn scan_to_msg(scan: &LaserScan, frame_id: &str) -> LaserScanMsg {

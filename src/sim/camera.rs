@@ -46,15 +46,25 @@ impl Default for RenderOptions {
     }
 }
 
-/// What a simulated camera does to light after the lens.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// What a simulated camera does to light after the lens. The simulator's cameras are
+/// realistic by default (`--camera linear` keeps the first camera); the bare renderer's
+/// [`RenderOptions`] stay linear, for the contour training views and tests that need
+/// linear values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum CameraProfile {
-    /// Values linear in light, noise added to them (the simulator's first camera).
-    #[default]
+    /// Values linear in light, noise added to them (the simulator's first camera); frames go
+    /// into logs as PNG.
     Linear,
-    /// A real camera: auto exposure, vignetting, the sRGB curve, noise after the curve.
+    /// A real camera: auto exposure, vignetting, the sRGB curve, noise after the curve; frames
+    /// go into logs as JPEG at [`LOG_JPEG_QUALITY`], as a camera driver's compressed topic.
+    #[default]
     Realistic,
 }
+
+/// The JPEG quality of the realistic camera's frames in logs (usb_cam's and
+/// image_transport's default is 80-95; 85 is the middle of it).
+pub const LOG_JPEG_QUALITY: u8 = 85;
 
 impl CameraProfile {
     /// The name on the command line.
@@ -62,6 +72,29 @@ impl CameraProfile {
         match self {
             CameraProfile::Linear => "linear",
             CameraProfile::Realistic => "realistic",
+        }
+    }
+
+    /// The tone curve a rig should state for this camera.
+    pub fn tone_curve(self) -> crate::camera::ToneCurve {
+        match self {
+            CameraProfile::Linear => crate::camera::ToneCurve::Linear,
+            CameraProfile::Realistic => crate::camera::ToneCurve::Srgb,
+        }
+    }
+
+    /// A frame as this camera's driver puts it into a log: PNG (lossless) from the linear
+    /// camera, JPEG at [`LOG_JPEG_QUALITY`] from the realistic one.
+    pub fn frame_msg(
+        self,
+        image: &RgbImage,
+        stamp_s: f64,
+        frame_id: &str,
+    ) -> Result<crate::log::msgs::CompressedImageMsg, image::ImageError> {
+        use crate::log::convert::{jpeg_frame_msg, png_frame_msg};
+        match self {
+            CameraProfile::Linear => png_frame_msg(image, stamp_s, frame_id),
+            CameraProfile::Realistic => jpeg_frame_msg(image, stamp_s, frame_id, LOG_JPEG_QUALITY),
         }
     }
 }
@@ -319,4 +352,66 @@ fn realistic_pixels(
                 .collect()
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth test frame with some texture: a gradient and a checker of 8 px.
+    fn frame() -> RgbImage {
+        RgbImage::from_fn(64, 48, |u, v| {
+            let check = if (u / 8 + v / 8) % 2 == 0 { 40 } else { 0 };
+            Rgb([
+                (u * 3 + check) as u8,
+                (v * 4 + check) as u8,
+                (100 + check) as u8,
+            ])
+        })
+    }
+
+    #[test]
+    fn frames_go_into_logs_as_their_camera_sends_them() {
+        use crate::image_decode::decode_compressed_msg;
+        let img = frame();
+        let png = CameraProfile::Linear.frame_msg(&img, 12.5, "cam").unwrap();
+        assert_eq!(png.format, "png");
+        assert_eq!(&png.data[..4], b"\x89PNG");
+        assert_eq!(decode_compressed_msg(&png).unwrap(), img, "PNG is lossless");
+        let jpeg = CameraProfile::Realistic
+            .frame_msg(&img, 12.5, "cam")
+            .unwrap();
+        assert_eq!(jpeg.format, "jpeg");
+        assert_eq!(
+            &jpeg.data[..2],
+            b"\xff\xd8",
+            "a JPEG's start-of-image marker"
+        );
+        assert_eq!(
+            (jpeg.header.frame_id.as_str(), jpeg.header.stamp),
+            ("cam", png.header.stamp)
+        );
+        let back = decode_compressed_msg(&jpeg).unwrap();
+        assert_eq!(back.dimensions(), img.dimensions());
+        let mean_error = back
+            .as_raw()
+            .iter()
+            .zip(img.as_raw())
+            .map(|(a, b)| (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / img.as_raw().len() as f64;
+        // Quality 85 keeps a smooth frame within a few levels, and it is not lossless.
+        assert!(
+            mean_error > 0.0 && mean_error < 3.0,
+            "mean error {mean_error}"
+        );
+    }
+
+    #[test]
+    fn each_profile_states_its_curve() {
+        use crate::camera::ToneCurve;
+        assert_eq!(CameraProfile::Linear.tone_curve(), ToneCurve::Linear);
+        assert_eq!(CameraProfile::Realistic.tone_curve(), ToneCurve::Srgb);
+        assert_eq!(CameraProfile::default(), CameraProfile::Realistic);
+    }
 }

@@ -51,6 +51,8 @@ pub struct CheckerboardSimConfig {
     pub image_noise_sigma: f64,
     /// Camera supersampling per pixel side. Default 4.
     pub samples_per_side: usize,
+    /// What the camera does after the lens. Default realistic.
+    pub camera_profile: CameraProfile,
     /// Range of the board's distance from the camera, metres. Default 2 to 3.
     pub distance_m: (f64, f64),
     /// The camera's lens, when `camera` is not given ([`checkerboard_camera_with`]). Default
@@ -83,6 +85,7 @@ impl CheckerboardSimConfig {
             board: CheckerboardSpec::default(),
             image_noise_sigma: 2.0,
             samples_per_side: 4,
+            camera_profile: CameraProfile::Realistic,
             distance_m: (2.0, 3.0),
             lens: LensModel::PlumbBob,
             camera: None,
@@ -565,7 +568,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             samples_per_side: config.samples_per_side,
             noise_sigma: config.image_noise_sigma,
             gain: 1.0,
-            profile: CameraProfile::Linear,
+            profile: config.camera_profile,
             adaptive: true,
         },
         &mut rng,
@@ -640,7 +643,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             height: cam.height,
             intrinsics: Some(cam.intrinsics),
             intrinsics_file: None,
-            tone_curve: None,
+            tone_curve: Some(config.camera_profile.tone_curve()),
             base_from_camera: PoseRecord::from(&camera_nominal),
             source: None,
             fps: None,
@@ -699,8 +702,8 @@ pub fn write_shot(shot: &CheckerboardShot, dir: &Path) -> Result<(), String> {
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
-/// What real photos add to `sim intrinsics` views (see [`crate::sim::photo`]). The default is
-/// none: the clean renders every recorded figure was measured on; photo-like sets are asked for.
+/// What real photos add to `sim intrinsics` views (see [`crate::sim::photo`]). The default
+/// adds no glare, hands or JPEG to the realistic camera's renders; photo-like sets are asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct PhotoOptions {
     /// A specular highlight over part of the board in every view (`--glare`).
@@ -713,6 +716,14 @@ pub struct PhotoOptions {
     /// Two hands holding the board by its edges in every view (`--hands`).
     #[serde(default)]
     pub hands: bool,
+    /// What the camera does after the lens (`--camera`). Default realistic; a truth file
+    /// without it was rendered linear.
+    #[serde(default = "linear_camera")]
+    pub camera: CameraProfile,
+}
+
+fn linear_camera() -> CameraProfile {
+    CameraProfile::Linear
 }
 
 impl PhotoOptions {
@@ -823,7 +834,7 @@ pub fn simulate_intrinsics_views_with(
             samples_per_side: 4,
             noise_sigma: 2.0,
             gain: rng.random_range(0.85..1.1),
-            profile: CameraProfile::Linear,
+            profile: photo.camera,
             adaptive: true,
         };
         let mut img = render(&scene, &cam, &base_from_camera, &options, &mut rng);

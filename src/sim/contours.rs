@@ -170,9 +170,14 @@ fn add_object(
     vec![m]
 }
 
+/// The JPEG qualities a realistic view is compressed at (a camera driver's range).
+const VIEW_JPEG_QUALITY: std::ops::RangeInclusive<u8> = 70..=95;
+
 /// Renders view `index` of the dataset drawn with `seed` (each view has its own generator, so
-/// any view can be rendered alone).
-pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
+/// any view can be rendered alone) through the camera `profile`: the realistic camera's views
+/// also go through JPEG at a quality of 70-95, as frames from a camera driver do (the scene
+/// and the labels are the same under either profile).
+pub fn render_contour_sample(seed: u64, index: u64, profile: CameraProfile) -> ContourSample {
     let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index);
     let mut scene = Scene::bare_room(
         -4.0,
@@ -275,10 +280,16 @@ pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
         samples_per_side: 2,
         noise_sigma: rng.random_range(1.0..4.0),
         gain,
-        profile: CameraProfile::Linear,
+        profile,
         adaptive: false,
     };
-    let image = render(&scene, &cam, &world_from_camera, &options, &mut rng);
+    let mut image = render(&scene, &cam, &world_from_camera, &options, &mut rng);
+    if profile == CameraProfile::Realistic {
+        let quality = rng.random_range(VIEW_JPEG_QUALITY);
+        // An in-memory round trip of a valid image at a valid quality cannot fail.
+        image = crate::sim::photo::jpeg_round_trip_rgb(&image, quality)
+            .expect("in-memory JPEG round trip");
+    }
 
     // Labels: one ray per pixel centre.
     let origin: Point3<f64> = world_from_camera.translation.vector.into();
@@ -337,11 +348,12 @@ pub fn render_contour_sample(seed: u64, index: u64) -> ContourSample {
 }
 
 /// Writes `count` views as `DIR/images/NNNN.png`, `DIR/labels/NNNN.png` and
-/// `DIR/masks/NNNN.png`, rendering views in parallel.
+/// `DIR/masks/NNNN.png`, rendering views in parallel through the camera `profile`.
 pub fn write_contour_dataset(
     dir: &Path,
     count: usize,
     seed: u64,
+    profile: CameraProfile,
 ) -> std::io::Result<Vec<Vec<ContourObject>>> {
     for sub in ["images", "labels", "masks"] {
         std::fs::create_dir_all(dir.join(sub))?;
@@ -350,7 +362,7 @@ pub fn write_contour_dataset(
     (0..count)
         .into_par_iter()
         .map(|i| {
-            let s = render_contour_sample(seed, i as u64);
+            let s = render_contour_sample(seed, i as u64, profile);
             let name = format!("{i:04}.png");
             crate::output_file::save_image(&s.image, &dir.join("images").join(&name))
                 .map_err(io)?;

@@ -7,7 +7,8 @@
 //!   revolutions, each ray cast from the pose at its own time (the driver's convention:
 //!   `ranges[0]` measured last);
 //! - `/<camera>/image_raw/compressed` or the compressed one of the camera's `topic`
-//!   (`sensor_msgs/msg/CompressedImage`, PNG);
+//!   (`sensor_msgs/msg/CompressedImage`: JPEG at quality 85 from the realistic camera, the
+//!   default; PNG from the linear one);
 //! - `/odom` or the base's `odom_topic` (`nav_msgs/msg/Odometry`, 50 Hz): wheel odometry with
 //!   scale and heading drift;
 //! - `/tf` (odom to base_link, from the odometry) and `/tf_static` (the rig);
@@ -24,13 +25,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose3;
 use crate::log::convert::{
-    BASE_FRAME, nanos, odometry_msg, png_frame_msg, rig_static_transforms, scan_to_msg,
-    transform_of,
+    BASE_FRAME, nanos, odometry_msg, rig_static_transforms, scan_to_msg, transform_of,
 };
 use crate::log::mcap_log::{LogError, LogWriter};
 use crate::log::msgs::{Header, TfMessage, Time, TransformStampedMsg};
 use crate::rig::Rig;
-use crate::sim::camera::{RenderOptions, render};
+use crate::sim::camera::{CameraProfile, RenderOptions, render};
 use crate::sim::lidar::{Spin, simulate_revolution};
 use crate::sim::{Material, Scene};
 
@@ -71,6 +71,9 @@ pub struct DriveConfig {
     pub start_time_s: f64,
     /// Anti-aliasing of the camera (samples per pixel side).
     pub samples_per_side: usize,
+    /// What the camera does after the lens, and how its frames are stored (realistic: JPEG
+    /// at quality 85; linear: PNG). Default realistic.
+    pub camera_profile: CameraProfile,
 }
 
 impl DriveConfig {
@@ -83,6 +86,7 @@ impl DriveConfig {
             odom_hz: 50.0,
             start_time_s: 1_800_000_000.0,
             samples_per_side: 2,
+            camera_profile: CameraProfile::Realistic,
         }
     }
 }
@@ -360,6 +364,7 @@ pub fn simulate_drive(
     let odom_topic = rig.odom_topic();
     let render_options = RenderOptions {
         samples_per_side: config.samples_per_side,
+        profile: config.camera_profile,
         ..RenderOptions::default()
     };
 
@@ -405,10 +410,13 @@ pub fn simulate_drive(
             next_frame += 1.0 / config.camera_fps;
             let world_from_camera = trajectory.world_from_base(t) * base_from_camera;
             let image = render(&scene, model, &world_from_camera, &render_options, &mut rng);
-            let msg = png_frame_msg(&image, t0 + t, frame_id).map_err(|e| LogError::Io {
-                path: out.to_path_buf(),
-                source: std::io::Error::other(e),
-            })?;
+            let msg = config
+                .camera_profile
+                .frame_msg(&image, t0 + t, frame_id)
+                .map_err(|e| LogError::Io {
+                    path: out.to_path_buf(),
+                    source: std::io::Error::other(e),
+                })?;
             log.write(topic, nanos(t0 + t), &msg)?;
             images += 1;
         }

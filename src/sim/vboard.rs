@@ -68,8 +68,8 @@ pub struct VBoardSessionConfig {
     pub perturb_mounting: bool,
     /// Closest and farthest board distance from the camera, metres. Default 1.3-2.7.
     pub range_m: (f64, f64),
-    /// What the camera does to light (the session's images; a log's frames stay linear).
-    /// Default linear.
+    /// What the camera does to light, in the session's images and a log's frames (the
+    /// realistic camera's go into logs as JPEG at quality 85). Default realistic.
     pub camera_profile: CameraProfile,
 }
 
@@ -84,7 +84,7 @@ impl VBoardSessionConfig {
             image_noise_sigma: 2.0,
             perturb_mounting: true,
             range_m: (1.3, 2.7),
-            camera_profile: CameraProfile::Linear,
+            camera_profile: CameraProfile::Realistic,
         }
     }
 }

@@ -4,9 +4,10 @@
 //!
 //! - `/<lidar>/scan` (`sensor_msgs/msg/LaserScan`): clockwise revolutions at the model's rate,
 //!   each ray cast at its own time against the board where it is at that time;
-//! - `/<camera>/image_raw/compressed` (`sensor_msgs/msg/CompressedImage`, PNG) at `fps`: a
-//!   frame whose exposure sees the board move is the average of sub-frames over the exposure
-//!   (motion blur), one in which it stands still is sharp;
+//! - `/<camera>/image_raw/compressed` (`sensor_msgs/msg/CompressedImage`: JPEG at quality 85
+//!   from the session's camera profile when realistic, the default; PNG when linear) at `fps`:
+//!   a frame whose exposure sees the board move is the average of sub-frames over the exposure
+//!   in linear light (motion blur), one in which it stands still is sharp;
 //! - `/tf_static` (the rig);
 //! - `/sim/truth` (JSON, once): [`VBoardLogTruth`], the session truth (the robot and board as
 //!   built, the board poses) and when the board stood still at each pose.
@@ -25,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose3;
 use crate::lidar2d::LaserScan;
-use crate::log::convert::{nanos, png_frame_msg, rig_static_transforms, scan_to_msg};
+use crate::log::convert::{nanos, rig_static_transforms, scan_to_msg};
 use crate::log::mcap_log::{LogError, LogWriter};
 use crate::rig::Rig;
 use crate::session::VBoardTruth;
@@ -399,15 +400,20 @@ pub fn simulate_vboard_log(
         .map(|_| rng.random_range(0.85..=1.1))
         .collect();
     // A still board renders the same at every frame but for the noise: render it once
-    // (as a session's image, 16 samples a pixel), add fresh noise per frame.
+    // (as a session's image, 16 samples a pixel), add fresh noise per frame. The realistic
+    // camera's noise comes after its curve, so adding it to the noiseless render is exact.
     let mut still_renders: Vec<Option<Vec<f32>>> = vec![None; plan.board_poses.len()];
+    let profile = config.session.camera_profile;
+    let curve = profile.tone_curve();
     let sharp = RenderOptions {
         noise_sigma: 0.0,
+        profile,
         ..RenderOptions::default()
     };
     let sub = RenderOptions {
         samples_per_side: 1,
         noise_sigma: 0.0,
+        profile,
         ..RenderOptions::default()
     };
     let sigma = config.session.image_noise_sigma;
@@ -447,6 +453,8 @@ pub fn simulate_vboard_log(
                 if let Stretch::Still { pose, .. } = path.stretch(a.max(0.0)) {
                     last_pose = *pose;
                 }
+                // Motion blur sums light: the sub-frames are averaged in linear light,
+                // then encoded by the camera's curve.
                 let n = config.blur_subframes.max(1);
                 let mut sum = vec![0f32; (w * h * 3) as usize];
                 for m in 0..n {
@@ -458,17 +466,22 @@ pub fn simulate_vboard_log(
                     let s = scene.with_board_at(&path.at(ts.max(0.0)));
                     let img = render(s, cam, &plan.base_from_camera, &options, &mut rng);
                     for (acc, v) in sum.iter_mut().zip(img.as_raw()) {
-                        *acc += *v as f32 / n as f32;
+                        *acc += curve.decode(*v as f64 / 255.0) as f32 / n as f32;
                     }
+                }
+                for v in &mut sum {
+                    *v = 255.0 * curve.encode(*v as f64) as f32;
                 }
                 blurred += 1;
                 add_noise(&sum, sigma, &mut rng, w, h)
             }
         };
-        let msg = png_frame_msg(&image, t0 + t, &frame_id).map_err(|e| LogError::Io {
-            path: out.to_path_buf(),
-            source: std::io::Error::other(e),
-        })?;
+        let msg = profile
+            .frame_msg(&image, t0 + t, &frame_id)
+            .map_err(|e| LogError::Io {
+                path: out.to_path_buf(),
+                source: std::io::Error::other(e),
+            })?;
         log.write(&topic, nanos(t0 + t), &msg)?;
         images += 1;
         frame += 1;
