@@ -794,12 +794,6 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
                 ),
             );
         }
-        // A camera driver's frames carry (about) the sRGB curve; linear data is the exception.
-        d.guess(
-            &table,
-            "tone_curve",
-            "camera drivers' frames are sRGB-encoded; `linear` for linear (raw) data".into(),
-        );
         d.rig.cameras.push(CameraSpec {
             name,
             frame_id: (!frame.is_empty()).then_some(frame),
@@ -807,7 +801,7 @@ pub fn draft_rig(path: &Path) -> Result<Draft, DraftError> {
             height,
             intrinsics,
             intrinsics_file: None,
-            tone_curve: Some(crate::camera::ToneCurve::Srgb),
+            tone_curve: None,
             base_from_camera,
             source: None,
             fps: None,

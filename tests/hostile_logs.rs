@@ -19,7 +19,8 @@ mod damage;
 use damage::Msg;
 
 /// A `sim drive` log of several chunks (written once per test run): chunks close at 1 MiB,
-/// so its 16 camera frames of about 440 kB make six.
+/// so its 16 camera frames of about 440 kB make six (PNG frames: the linear camera's; the
+/// realistic camera's JPEG frames would fit in one chunk).
 fn drive_log() -> &'static (PathBuf, Vec<u8>) {
     static LOG: OnceLock<(PathBuf, Vec<u8>)> = OnceLock::new();
     LOG.get_or_init(|| {
@@ -27,6 +28,7 @@ fn drive_log() -> &'static (PathBuf, Vec<u8>) {
         let path = dir.join("drive.mcap");
         let mut cfg = DriveConfig::new(3.0, 4);
         cfg.camera_fps = 5.0;
+        cfg.camera_profile = lidarcam::sim::camera::CameraProfile::Linear;
         simulate_drive(&default_rig(), &cfg, &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         (path, bytes)

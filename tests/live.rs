@@ -239,9 +239,11 @@ fn a_full_disk_stops_the_recording_cleanly_and_keeps_what_was_written() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("run.mcap");
-    // A 3 MB file-size limit stands in for a disk that fills: writes beyond it fail.
+    // A 1.28 MB file-size limit stands in for a disk that fills: writes beyond it fail (25 s
+    // of the emulated robot, its JPEG frames included, are about 1.7 MB; chunks close at
+    // 1 MiB, so one chunk is whole on disk).
     let command = format!(
-        "ulimit -f 6000 && exec '{}' run --rig '{}' --emulate --duration 10 --out '{}' --json",
+        "ulimit -f 2500 && exec '{}' run --rig '{}' --emulate --duration 25 --out '{}' --json",
         env!("CARGO_BIN_EXE_lidarcam"),
         rig_path(),
         dir.display()
@@ -269,7 +271,7 @@ fn a_full_disk_stops_the_recording_cleanly_and_keeps_what_was_written() {
     // What was written before the disk filled reads back: every message of the chunks on
     // disk, scans and odometry among them.
     let size = std::fs::metadata(&log).unwrap().len();
-    assert!(size <= 6000 * 512 && size > 500_000, "{size}");
+    assert!(size <= 2500 * 512 && size > 500_000, "{size}");
     let counts = topic_counts(&log);
     assert!(counts.get("/odom").copied().unwrap_or(0) > 20, "{counts:?}");
     assert!(

@@ -288,18 +288,6 @@ fn rig_draft_of_a_simulated_drive_gives_the_rig_that_wrote_it() {
     assert_eq!((c.width, c.height), (w.width, w.height));
     assert_eq!(c.frame_id(), w.frame_id());
     assert_pose_eq(&c.base_from_camera, &w.base_from_camera, "camera");
-    // The drive's frames are the realistic camera's (sRGB), as the shipped rig says; the draft
-    // guesses sRGB, as camera drivers send, and marks it guessed (checked below).
-    assert_eq!(c.tone_curve, Some(lidarcam::camera::ToneCurve::Srgb));
-    assert_eq!(c.tone_curve, w.tone_curve);
-    assert!(
-        v["guessed"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|g| g.as_str().unwrap().ends_with(".tone_curve")),
-        "{v}"
-    );
     // The simulator writes no CameraInfo: no intrinsics, and the file says why.
     assert!(c.intrinsics.is_none());
     assert!(text.contains("no CameraInfo"), "{text}");

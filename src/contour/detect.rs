@@ -52,8 +52,9 @@ type Plan = std::sync::Arc<TypedSimplePlan>;
 /// A loaded, optimised detector.
 pub struct ContourDetector {
     plan: Plan,
-    /// Probability above which a thinned pixel is an outline. Default 0.2: the shipped model's
-    /// best single threshold (ODS) on its validation set (seed 200), not on the test set.
+    /// Probability above which a thinned pixel is an outline. Default 0.18: the shipped model's
+    /// best single threshold (ODS) on its validation set (seeds 200 and 201, linear and
+    /// realistic views), not on the test set.
     pub threshold: f32,
     /// Regions smaller than this (model pixels) are dropped.
     pub min_area: f64,
@@ -164,7 +165,7 @@ impl ContourDetector {
         }
         Ok(ContourDetector {
             plan,
-            threshold: 0.2,
+            threshold: 0.18,
             min_area: 30.0,
         })
     }

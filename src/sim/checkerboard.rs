@@ -560,6 +560,10 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
         );
     }
 
+    // The image draws from its own generator, so that the camera profile (whose renders draw
+    // different amounts) leaves the cloud's noise as it is: a shot's error depends much on
+    // that draw, and profiles are compared on the same clouds.
+    let mut image_rng = ChaCha8Rng::seed_from_u64(rng.random());
     let image = render(
         &scene,
         &cam,
@@ -571,7 +575,7 @@ pub fn simulate_checkerboard(config: &CheckerboardSimConfig) -> CheckerboardShot
             profile: config.camera_profile,
             adaptive: true,
         },
-        &mut rng,
+        &mut image_rng,
     );
     let cloud = simulate_cloud(
         &scene,
