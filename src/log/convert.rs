@@ -37,10 +37,25 @@ pub fn jpeg_frame_msg(
     frame_id: &str,
     quality: u8,
 ) -> Result<CompressedImageMsg, image::ImageError> {
+    Ok(compressed_frame(
+        stamp_s,
+        frame_id,
+        "jpeg",
+        encode_jpeg(image, quality)?,
+    ))
+}
+
+/// Baseline JPEG at `quality` (clamped to 1-100) in the image's own colour type (RGB or
+/// grey), as a camera driver compresses a frame.
+pub fn encode_jpeg<I>(image: &I, quality: u8) -> Result<Vec<u8>, image::ImageError>
+where
+    I: image::GenericImageView,
+    I::Pixel: image::PixelWithColorType,
+{
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, quality.clamp(1, 100))
         .encode_image(image)?;
-    Ok(compressed_frame(stamp_s, frame_id, "jpeg", jpeg))
+    Ok(jpeg)
 }
 
 fn compressed_frame(

@@ -242,13 +242,15 @@ pub fn apply_rgb(
     });
 }
 
-/// Encodes as baseline JPEG at `quality` (1-100) and decodes back, as a camera or a
-/// `CompressedImage` topic would deliver the frame.
-pub fn jpeg_round_trip(img: &DynamicImage, quality: u8) -> Result<DynamicImage, String> {
-    let mut buf = Vec::new();
-    let encoder =
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, quality.clamp(1, 100));
-    img.write_with_encoder(encoder)
+/// Encodes as baseline JPEG at `quality` (1-100) in the image's colour type, by the encoder
+/// the simulator's log frames use, and decodes back, as a camera or a `CompressedImage`
+/// topic would deliver the frame.
+pub fn jpeg_round_trip<I>(img: &I, quality: u8) -> Result<DynamicImage, String>
+where
+    I: image::GenericImageView,
+    I::Pixel: image::PixelWithColorType,
+{
+    let buf = crate::log::convert::encode_jpeg(img, quality)
         .map_err(|e| format!("JPEG encoding at quality {quality}: {e}"))?;
     image::load(Cursor::new(&buf), ImageFormat::Jpeg)
         .map_err(|e| format!("JPEG decoding at quality {quality}: {e}"))
@@ -256,12 +258,12 @@ pub fn jpeg_round_trip(img: &DynamicImage, quality: u8) -> Result<DynamicImage, 
 
 /// [`jpeg_round_trip`] of an RGB image.
 pub fn jpeg_round_trip_rgb(img: &RgbImage, quality: u8) -> Result<RgbImage, String> {
-    Ok(jpeg_round_trip(&DynamicImage::ImageRgb8(img.clone()), quality)?.to_rgb8())
+    Ok(jpeg_round_trip(img, quality)?.to_rgb8())
 }
 
 /// [`jpeg_round_trip`] of a grey image.
 pub fn jpeg_round_trip_gray(img: &GrayImage, quality: u8) -> Result<GrayImage, String> {
-    Ok(jpeg_round_trip(&DynamicImage::ImageLuma8(img.clone()), quality)?.to_luma8())
+    Ok(jpeg_round_trip(img, quality)?.to_luma8())
 }
 
 #[cfg(test)]
